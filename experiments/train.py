@@ -1,0 +1,289 @@
+"""Multi-seed MASAC training: one jitted, seed-vmapped program; host loop over chunks.
+
+    python -m experiments.train --preset cpu --seeds 4 --out runs/NAME [--resume] [--FIELD VALUE]
+
+Every ``TrainConfig`` field is a flag (``--help`` lists them; the preset sets the defaults).
+Writes ``config.json``, ``metrics.csv`` (per chunk and seed), ``reward_curve.png``, orbax
+checkpoints under ``checkpoints/`` and ``eval.json``. With several devices the seeds are sharded
+along a ``seed`` mesh axis; across processes, pass ``--coordinator HOST:PORT --num-processes P
+--process-id I`` to every process (JAX's multi-controller runtime).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["RunResult", "main", "run"]
+
+
+@dataclass
+class RunResult:
+    state: Any  # final TrainState, leaves [S, ...]
+    eval: dict[str, Any]  # eval.json contents
+    out: Path
+
+
+def _parse(argv: list[str]):
+    import tyro
+
+    from masac_jax.config import PRESETS
+
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
+    pre.add_argument("--seeds", type=int, default=1)
+    pre.add_argument("--out", type=Path, default=None)
+    pre.add_argument("--resume", action="store_true")
+    pre.add_argument("--max-chunks", type=int, default=None,
+                     help="stop after this many chunks in this invocation (resume later)")
+    pre.add_argument("--no-progress", action="store_true")
+    pre.add_argument("--coordinator", default=None, help="HOST:PORT of process 0")
+    pre.add_argument("--num-processes", type=int, default=1)
+    pre.add_argument("--process-id", type=int, default=0)
+    known, rest = pre.parse_known_args(argv)
+    if "-h" in rest or "--help" in rest:
+        print(pre.format_help())
+    config = tyro.cli(
+        type(PRESETS[known.preset]), default=PRESETS[known.preset], args=rest,
+        prog="python -m experiments.train",
+    )
+    if known.seeds < 1:
+        raise SystemExit(f"--seeds must be >= 1, got {known.seeds}")
+    if known.out is None:
+        known.out = Path("runs") / f"{known.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
+    return known, config
+
+
+def _scalar_rows(metrics: dict[str, np.ndarray], chunk: int, steps_per_s: float, n: int):
+    """One CSV row per seed; vector metrics (alpha, entropy) become one column per robot."""
+    seeds = next(iter(metrics.values())).shape[0]
+    rows = []
+    for s in range(seeds):
+        row: dict[str, Any] = {"chunk": chunk, "seed": s, "steps_per_s": round(steps_per_s, 1)}
+        for k, v in metrics.items():
+            v = np.asarray(v[s])
+            if v.ndim == 0:
+                row[k] = float(v)
+            else:
+                for i in range(v.shape[0]):
+                    row[f"{k}_{i}"] = float(v[i])
+        rows.append(row)
+    return rows
+
+
+def _reward_curve(csv_path: Path, png_path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(csv_path) as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return
+    seeds = sorted({int(r["seed"]) for r in rows})
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for ax, key, label in ((axes[0], "return", "mean episode team return"),
+                           (axes[1], "success", "training success rate")):
+        curves = []
+        for s in seeds:
+            rs = [r for r in rows if int(r["seed"]) == s]
+            x = np.array([float(r["env_steps"]) for r in rs])
+            curves.append(np.array([float(r[key]) for r in rs]))
+        m = min(len(c) for c in curves)
+        y = np.stack([c[:m] for c in curves])
+        ax.plot(x[:m], y.mean(0), label=f"mean over {len(seeds)} seed(s)")
+        if len(seeds) > 1:
+            ax.fill_between(x[:m], y.min(0), y.max(0), alpha=0.25, label="min-max over seeds")
+        ax.set_xlabel("env steps per seed")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=120)
+    plt.close(fig)
+
+
+def _to_host(tree):
+    import jax
+    from jax.experimental import multihost_utils
+
+    if jax.process_count() > 1:
+        tree = multihost_utils.process_allgather(tree, tiled=True)
+    return jax.tree.map(np.asarray, tree)
+
+
+def run(
+    config,
+    seeds: int,
+    out: Path,
+    resume: bool = False,
+    max_chunks: int | None = None,
+    progress: bool = True,
+) -> RunResult:
+    """Trains ``seeds`` seeds of ``config`` into ``out`` (see the module docstring)."""
+    import jax
+    import jax.numpy as jnp
+    from jax.sharding import NamedSharding
+    from jax.sharding import PartitionSpec as P
+    from tqdm import tqdm
+
+    from masac_jax.checkpoint import Checkpointer
+    from masac_jax.config import config_to_dict
+    from masac_jax.train import make_train
+
+    trainer = make_train(config)  # validates before tracing
+    out = Path(out).absolute()
+    out.mkdir(parents=True, exist_ok=True)
+    cfg_dict = config_to_dict(config)
+    meta = {"config": cfg_dict, "num_seeds": seeds}
+    lead = jax.process_index() == 0
+
+    ndev = jax.device_count()
+    sharding = None
+    if ndev > 1 and seeds % ndev == 0:
+        mesh = jax.make_mesh((ndev,), ("seed",))
+        sharding = NamedSharding(mesh, P("seed"))
+
+    def place(x):
+        x = np.asarray(x)
+        if sharding is None:
+            return jnp.asarray(x)
+        return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
+
+    keys = place(np.stack([np.asarray(jax.random.PRNGKey(config.seed + s)) for s in range(seeds)]))
+    hp = jax.tree.map(lambda v: place(np.full((seeds,), v, np.float32)), config.default_hparams())
+    vjit = (lambda f: jax.jit(jax.vmap(f))) if sharding is None else (
+        lambda f: jax.jit(jax.vmap(f), out_shardings=sharding))
+    init_fn, warm_fn = vjit(trainer.init), vjit(trainer.warmup)
+    chunk_fn, eval_fn = vjit(trainer.chunk), vjit(trainer.evaluate)
+
+    ckpt = Checkpointer(out / "checkpoints")
+    csv_path = out / "metrics.csv"
+    start_chunk = 0
+    state = None
+    if resume:
+        abstract = jax.eval_shape(init_fn, keys, hp)
+        if sharding is not None:
+            abstract = jax.tree.map(
+                lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sharding), abstract
+            )
+        restored = ckpt.restore(abstract, meta)
+        if restored is None:
+            print(f"no checkpoint in {out / 'checkpoints'}; starting fresh", file=sys.stderr)
+        else:
+            start_chunk, state = restored
+            if lead and csv_path.exists():  # drop rows logged after the restored checkpoint
+                with open(csv_path) as f:
+                    rows = [r for r in csv.DictReader(f) if int(r["chunk"]) < start_chunk]
+                _write_csv(csv_path, rows, mode="w")
+    if state is None:
+        state = warm_fn(init_fn(keys, hp), hp)
+        if lead and csv_path.exists():
+            csv_path.unlink()
+    if lead:
+        (out / "config.json").write_text(json.dumps(meta, indent=2))
+
+    total = config.num_chunks
+    stop = total if max_chunks is None else min(total, start_chunk + max_chunks)
+    bar = tqdm(total=total, initial=start_chunk, disable=not (progress and lead), unit="chunk",
+               dynamic_ncols=True)
+    last_eval: dict[str, np.ndarray] | None = None
+    for c in range(start_chunk, stop):
+        t0 = time.perf_counter()
+        new_state, m = chunk_fn(state, hp)
+        m = _to_host(m)
+        dt = time.perf_counter() - t0
+        bad = [k for k, v in m.items() if not np.all(np.isfinite(v))]
+        if bad:
+            raise FloatingPointError(
+                f"non-finite training metrics {bad} in chunk {c}; stopped. The last good "
+                f"checkpoint in {out / 'checkpoints'} (steps {ckpt.steps()}) is intact; "
+                f"lower the learning rates or enable grad_clip and resume from it."
+            )
+        state = new_state
+        steps_per_s = config.iters_per_chunk * config.env_steps_per_iter * seeds / dt
+        if lead:
+            _write_csv(csv_path, _scalar_rows(m, c, steps_per_s, config.num_robots))
+        bar.update(1)
+        bar.set_postfix(steps_s=f"{steps_per_s:,.0f}", ret=f"{m['return'].mean():.2f}",
+                        succ=f"{m['success'].mean():.2f}", coll=f"{m['collision_episodes'].mean():.2f}")
+        done = c + 1
+        if done % config.eval_every_chunks == 0 or done == total or done == stop:
+            last_eval = _to_host(eval_fn(state))
+            ckpt.save(done, state, meta, {"eval_success": float(last_eval["success"].mean())})
+    bar.close()
+    ckpt.close()
+    if last_eval is None:
+        last_eval = _to_host(eval_fn(state))
+    result = _eval_summary(last_eval, config, int(min(stop, total)))
+    if lead:
+        (out / "eval.json").write_text(json.dumps(result, indent=2))
+        _reward_curve(csv_path, out / "reward_curve.png")
+    return RunResult(state=state, eval=result, out=out)
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]], mode: str = "a") -> None:
+    if not rows:
+        if mode == "w":
+            path.unlink(missing_ok=True)
+        return
+    new = mode == "w" or not path.exists()
+    with open(path, mode, newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        if new:
+            w.writeheader()
+        w.writerows(rows)
+
+
+def _eval_summary(ev: dict[str, np.ndarray], config, chunks: int) -> dict[str, Any]:
+    per_seed = {k: np.asarray(v).tolist() for k, v in ev.items()}
+    best = int(np.argmax(np.asarray(ev["success"]) - 1e-3 * np.asarray(ev["collision_episode"])))
+    summary = {k: {"mean": float(np.mean(v)), "std": float(np.std(v))} for k, v in ev.items()}
+    return {
+        "episodes_per_seed": config.eval_episodes,
+        "scenario": "random",
+        "chunks": chunks,
+        "env_steps_per_seed": config.warmup_iters * config.env_steps_per_iter
+        + chunks * config.iters_per_chunk * config.env_steps_per_iter,
+        "per_seed": per_seed,
+        "summary": summary,
+        "best_seed": best,
+        "metric_notes": "success: all robots within goal_radius at some step of 50; "
+        "collision_episode: share of episodes with any pair closer than safe_distance; "
+        "collisions: total pair-steps in collision over all episodes.",
+        "finite": bool(all(math.isfinite(x) for v in per_seed.values() for x in np.ravel(v))),
+    }
+
+
+def main(argv: list[str] | None = None) -> RunResult:
+    known, config = _parse(sys.argv[1:] if argv is None else argv)
+    if known.coordinator is not None or known.num_processes > 1:
+        import jax
+
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(
+            coordinator_address=known.coordinator,
+            num_processes=known.num_processes,
+            process_id=known.process_id,
+        )
+    res = run(config, known.seeds, known.out, known.resume, known.max_chunks,
+              progress=not known.no_progress)
+    s = res.eval["summary"]
+    print(f"eval on {config.eval_episodes} held-out scenes, {known.seeds} seed(s): "
+          f"success {s['success']['mean']:.3f} +- {s['success']['std']:.3f}, "
+          f"collision episodes {s['collision_episode']['mean']:.3f}; wrote {res.out}")
+    return res
+
+
+if __name__ == "__main__":
+    main()

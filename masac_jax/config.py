@@ -1,0 +1,246 @@
+"""Training configuration: a frozen, typed dataclass (static) and traced hyper-parameters.
+
+``TrainConfig`` fixes shapes and the program (static under ``jit``); ``HParams`` holds the numbers
+that may be traced, so one compiled program can be ``vmap``-ed over seeds *and* over, e.g.,
+``alpha_init`` (the alpha-init ablation).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import jax.numpy as jnp
+from flax import struct
+
+from envs import EnvParams, validate_params
+
+__all__ = ["HParams", "PRESETS", "TrainConfig", "config_from_dict", "config_to_dict"]
+
+
+@struct.dataclass
+class HParams:
+    """Traced hyper-parameters (each a scalar array, so they can be batched)."""
+
+    alpha_init: jnp.ndarray
+    """Initial entropy temperature of every robot, Eq. (14) (paper, Table II: 0.01)."""
+    lr_actor: jnp.ndarray
+    """Adam step size of the actors."""
+    lr_critic: jnp.ndarray
+    """Adam step size of the twin critic."""
+    lr_alpha: jnp.ndarray
+    """Adam step size of the log-temperatures."""
+    gamma: jnp.ndarray
+    """Discount factor of Eq. (6)."""
+    reward_scale: float | jnp.ndarray
+    """Rewards are multiplied by this before the TD target (the paper's "reward scaling")."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that defines a training program. Every field is a CLI flag of experiments.train."""
+
+    env: EnvParams = field(default_factory=EnvParams)
+    """The world (team size, reward weights, observation options)."""
+    num_envs: int = 16
+    """Parallel worlds per seed, stepped together."""
+    total_env_steps: int = 400_000
+    """Per seed, counted as world-steps (``num_envs`` per vectorized step)."""
+    warmup_env_steps: int = 10_000
+    """World-steps of uniform random actions before learning starts (paper: 1e3 episodes)."""
+    steps_per_iter: int = 1
+    """Vectorized env steps between two bursts of updates."""
+    updates_per_iter: int = 1
+    """Gradient updates per burst (paper: 50 steps, then 50 updates = "update frequency 50")."""
+    iters_per_chunk: int = 500
+    """Iterations fused into one jitted ``lax.scan``; logging/eval/checkpoints run between chunks."""
+    buffer_size: int = 200_000
+    """Replay capacity in transitions (rounded up to a multiple of ``num_envs``)."""
+    batch_size: int = 256
+    """Mini-batch of joint transitions per update."""
+    actor_hidden: tuple[int, ...] = (500, 128)
+    """Hidden widths of each decentralized actor (paper: [500, 128])."""
+    critic_hidden: tuple[int, ...] = (1024, 512, 300)
+    """Hidden widths of each of the twin centralized critics (paper: [1024, 512, 300])."""
+    critic_mode: Literal["per_robot", "team"] = "per_robot"
+    """``per_robot``: one Q head per robot on its own reward r_i (Eq. (6) and Algorithm 1's
+    theta_i); ``team``: one Q of the summed reward with the summed entropy bonus."""
+    share_actor_params: bool = False
+    """One actor network for all robots (with the index code in the observation) instead of N."""
+    actor_delay: int = 1
+    """Actor and temperature update every ``actor_delay`` critic updates (paper: 1)."""
+    tau: float = 0.005
+    """Polyak rate of the target critics (paper: 0.005)."""
+    target_entropy: float | None = None
+    """Target entropy per robot, Eq. (14); ``None`` means ``-dim(A) = -2``."""
+    log_std_min: float = -5.0
+    """Lower clip of the actor's log standard deviation."""
+    log_std_max: float = 2.0
+    """Upper clip of the actor's log standard deviation."""
+    alpha_init: float = 0.01
+    """Default of ``HParams.alpha_init`` (paper: 0.01)."""
+    lr_actor: float = 1e-3
+    """Default of ``HParams.lr_actor`` (paper: 1e-3)."""
+    lr_critic: float = 1e-3
+    """Default of ``HParams.lr_critic`` (paper: 1e-3)."""
+    lr_alpha: float = 1e-3
+    """Default of ``HParams.lr_alpha`` (paper: not given)."""
+    gamma: float = 0.99
+    """Default of ``HParams.gamma`` (paper: not given)."""
+    reward_scale: float = 1.0
+    """Default of ``HParams.reward_scale`` (paper: "reward scaling", value not given)."""
+    grad_clip: float = 0.0
+    """Global-norm gradient clip for all networks (0: off)."""
+    eval_episodes: int = 100
+    """Held-out random scenarios per evaluation (keys disjoint from training)."""
+    eval_every_chunks: int = 4
+    """Evaluate (and checkpoint) every this many chunks, and at the end."""
+    seed: int = 0
+    """Base seed; seed s of a multi-seed run trains with key ``PRNGKey(seed + s)``."""
+
+    # ------------------------------------------------------------------ derived
+    @property
+    def num_robots(self) -> int:
+        return self.env.num_robots
+
+    @property
+    def env_steps_per_iter(self) -> int:
+        return self.num_envs * self.steps_per_iter
+
+    @property
+    def num_iters(self) -> int:
+        """Learning iterations after warm-up (rounded up to whole chunks)."""
+        learn = max(0, self.total_env_steps - self.warmup_env_steps)
+        iters = math.ceil(learn / self.env_steps_per_iter)
+        return math.ceil(iters / self.iters_per_chunk) * self.iters_per_chunk
+
+    @property
+    def num_chunks(self) -> int:
+        return self.num_iters // self.iters_per_chunk
+
+    @property
+    def warmup_iters(self) -> int:
+        return math.ceil(self.warmup_env_steps / self.env_steps_per_iter)
+
+    @property
+    def capacity(self) -> int:
+        return math.ceil(self.buffer_size / self.num_envs) * self.num_envs
+
+    @property
+    def entropy_target(self) -> float:
+        return -2.0 if self.target_entropy is None else float(self.target_entropy)
+
+    def default_hparams(self) -> HParams:
+        return HParams(
+            alpha_init=jnp.float32(self.alpha_init),
+            lr_actor=jnp.float32(self.lr_actor),
+            lr_critic=jnp.float32(self.lr_critic),
+            lr_alpha=jnp.float32(self.lr_alpha),
+            gamma=jnp.float32(self.gamma),
+            reward_scale=jnp.float32(self.reward_scale),
+        )
+
+    def validate(self) -> None:
+        """Raises ``ValueError`` naming the field for any out-of-range value (before tracing)."""
+        validate_params(self.env)
+        positive = ("num_envs", "total_env_steps", "steps_per_iter", "updates_per_iter",
+                    "iters_per_chunk", "buffer_size", "batch_size", "actor_delay",
+                    "eval_episodes", "eval_every_chunks")
+        for name in positive:
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"TrainConfig.{name} must be an int >= 1, got {value!r}")
+        if not isinstance(self.warmup_env_steps, int) or self.warmup_env_steps < 0:
+            raise ValueError(f"TrainConfig.warmup_env_steps must be an int >= 0, "
+                             f"got {self.warmup_env_steps!r}")
+        if self.batch_size > self.capacity:
+            raise ValueError(f"TrainConfig.batch_size={self.batch_size} exceeds the replay "
+                             f"capacity {self.capacity}")
+        if max(self.warmup_env_steps, self.env_steps_per_iter) < self.batch_size:
+            raise ValueError(
+                f"TrainConfig.warmup_env_steps={self.warmup_env_steps} must be >= batch_size="
+                f"{self.batch_size} so the first update has a full mini-batch"
+            )
+        for name in ("actor_hidden", "critic_hidden"):
+            widths = getattr(self, name)
+            if not widths or any(int(w) < 1 for w in widths):
+                raise ValueError(f"TrainConfig.{name} must be non-empty positive widths, "
+                                 f"got {widths!r}")
+        if self.critic_mode not in ("per_robot", "team"):
+            raise ValueError(f"TrainConfig.critic_mode must be 'per_robot' or 'team', "
+                             f"got {self.critic_mode!r}")
+        checks = {
+            "tau": (0 < self.tau <= 1, "in (0, 1]"),
+            "alpha_init": (self.alpha_init > 0, "> 0"),
+            "lr_actor": (self.lr_actor > 0, "> 0"),
+            "lr_critic": (self.lr_critic > 0, "> 0"),
+            "lr_alpha": (self.lr_alpha >= 0, ">= 0"),
+            "gamma": (0 <= self.gamma < 1, "in [0, 1)"),
+            "reward_scale": (self.reward_scale > 0, "> 0"),
+            "grad_clip": (self.grad_clip >= 0, ">= 0"),
+            "log_std_max": (self.log_std_max > self.log_std_min, "> log_std_min"),
+        }
+        for name, (ok, want) in checks.items():
+            if not ok or not math.isfinite(float(getattr(self, name))):
+                raise ValueError(f"TrainConfig.{name} must be {want}, got {getattr(self, name)!r}")
+
+
+def config_to_dict(config: TrainConfig) -> dict[str, Any]:
+    """JSON-able dict of a config (the env params nested under ``env``)."""
+    d = {f.name: getattr(config, f.name) for f in dataclasses.fields(config) if f.name != "env"}
+    d["env"] = {f.name: getattr(config.env, f.name) for f in dataclasses.fields(config.env)}
+    return json.loads(json.dumps(d, default=float, allow_nan=True))
+
+
+def config_from_dict(d: dict[str, Any]) -> TrainConfig:
+    """Inverse of ``config_to_dict``."""
+    d = dict(d)
+    env = EnvParams(**d.pop("env"))
+    for name in ("actor_hidden", "critic_hidden"):
+        d[name] = tuple(d[name])
+    return TrainConfig(env=env, **d)
+
+
+PRESETS: dict[str, TrainConfig] = {
+    # What learns the 3-robot task fastest on a 2-core laptop CPU (see the README's recipe).
+    "cpu": TrainConfig(
+        env=EnvParams(observe_neighbor_velocity=True),
+        num_envs=16,
+        total_env_steps=600_000,
+        warmup_env_steps=10_000,
+        steps_per_iter=1,
+        updates_per_iter=1,
+        iters_per_chunk=1000,
+        buffer_size=200_000,
+        batch_size=256,
+        actor_hidden=(256, 256),
+        critic_hidden=(256, 256),
+        alpha_init=0.01,
+        lr_actor=3e-4,
+        lr_critic=1e-3,
+        gamma=0.95,
+        eval_every_chunks=5,
+    ),
+    # Table II of the paper, exactly; the paper's reward.
+    "paper": TrainConfig(
+        num_envs=1,
+        total_env_steps=50_000 * 50,
+        warmup_env_steps=1_000 * 50,
+        steps_per_iter=50,
+        updates_per_iter=50,
+        iters_per_chunk=20,
+        buffer_size=1_000_000,
+        batch_size=2048,
+        actor_hidden=(500, 128),
+        critic_hidden=(1024, 512, 300),
+        alpha_init=0.01,
+        lr_actor=1e-3,
+        lr_critic=1e-3,
+        tau=0.005,
+        actor_delay=1,
+        eval_every_chunks=50,
+    ),
+}

@@ -1,0 +1,187 @@
+"""The fused training program: ``make_train(config) -> Trainer`` with a pure ``train(key, hparams)``.
+
+One *iteration* steps all ``num_envs`` worlds ``steps_per_iter`` times (behaviour actions,
+auto-reset, buffer writes) and then takes ``updates_per_iter`` gradient steps; a *chunk* is a
+``lax.scan`` of ``iters_per_chunk`` iterations. Everything inside a chunk is one XLA program, so it
+``jit``-s and ``vmap``-s over seeds and traced ``HParams`` alike. The host loop (experiments.train)
+calls ``chunk`` repeatedly and does progress, evaluation and checkpoints in between.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs import EnvState, MultiRobotEnv
+from masac_jax.algorithm import Algorithm, make_masac
+from masac_jax.buffer import BufferState, Transition, buffer_add, buffer_init, buffer_sample
+from masac_jax.config import HParams, TrainConfig
+from masac_jax.evaluate import evaluate
+
+__all__ = ["TrainState", "Trainer", "make_train"]
+
+
+@struct.dataclass
+class TrainState:
+    """The whole training state of one seed: everything a checkpoint must hold."""
+
+    algo: Any  # learner parameters, targets, optimizer states, temperatures
+    buffer: BufferState  # replay memory
+    env_state: EnvState  # leaves [E, ...] the worlds
+    obs: jax.Array  # [E, N, obs_dim] current observations
+    key: jax.Array  # [2] uint32 PRNG key
+    env_steps: jax.Array  # [] int32 world-steps taken (E per vectorized step)
+    iters: jax.Array  # [] int32 iterations done, warm-up included
+    ep_return: jax.Array  # [E] running team return of the current episodes
+    ep_reached: jax.Array  # [E, N] robot has reached its goal in the current episode
+    ep_collided: jax.Array  # [E] some pair collided in the current episode
+
+
+class Trainer(NamedTuple):
+    config: TrainConfig
+    algorithm: Algorithm
+    init: Callable[[jax.Array, HParams], TrainState]
+    warmup: Callable[[TrainState, HParams], TrainState]
+    chunk: Callable[[TrainState, HParams], tuple[TrainState, dict[str, jax.Array]]]
+    train: Callable[[jax.Array, HParams], tuple[TrainState, dict[str, jax.Array]]]
+    evaluate: Callable[[TrainState], dict[str, jax.Array]]
+
+
+def make_train(
+    config: TrainConfig,
+    make_algorithm: Callable[[TrainConfig, int, int], Algorithm] = make_masac,
+) -> Trainer:
+    """Builds the pure training functions for ``config`` (validated here, before any tracing)."""
+    config.validate()
+    env = MultiRobotEnv()
+    p = config.env
+    n, e = config.num_robots, config.num_envs
+    algo = make_algorithm(config, env.obs_dim(p), env.global_state_dim(p))
+    gstate = jax.vmap(env.global_state, (0, None))
+
+    def init(key: jax.Array, hp: HParams) -> TrainState:
+        k_algo, k_env, k_run = jax.random.split(key, 3)
+        obs, env_state = env.reset_batch(k_env, p, e)
+        example = Transition(
+            gstate=jnp.zeros((env.global_state_dim(p),)),
+            obs=obs[0],
+            action=jnp.zeros((n, 2)),
+            reward=jnp.zeros((n,)),
+            next_gstate=jnp.zeros((env.global_state_dim(p),)),
+            next_obs=obs[0],
+            terminated=jnp.zeros((), bool),
+        )
+        return TrainState(
+            algo=algo.init(k_algo, hp),
+            buffer=buffer_init(example, config.capacity),
+            env_state=env_state,
+            obs=obs,
+            key=k_run,
+            env_steps=jnp.zeros((), jnp.int32),
+            iters=jnp.zeros((), jnp.int32),
+            ep_return=jnp.zeros((e,)),
+            ep_reached=jnp.zeros((e, n), bool),
+            ep_collided=jnp.zeros((e,), bool),
+        )
+
+    def env_step(ts: TrainState, learn: bool):
+        key, k_act, k_env = jax.random.split(ts.key, 3)
+        if learn:
+            action = algo.explore(ts.algo, ts.obs, k_act)
+        else:
+            action = jax.random.uniform(k_act, (e, n, 2), minval=-1.0, maxval=1.0)
+        obs, env_state, reward, term, trunc, info = env.step_batch(k_env, ts.env_state, action, p)
+        tr = Transition(
+            gstate=gstate(ts.env_state, p),
+            obs=ts.obs,
+            action=action,
+            reward=reward,
+            next_gstate=gstate(info["final_state"], p),
+            next_obs=info["final_obs"],
+            terminated=term,
+        )
+        done = term | trunc
+        ep_return = ts.ep_return + reward.sum(-1)
+        ep_reached = ts.ep_reached | info["reached"]
+        ep_collided = ts.ep_collided | (info["collision_pairs"] > 0)
+        stats = {
+            "episodes": done.sum(),
+            "return": jnp.sum(jnp.where(done, ep_return, 0.0)),
+            "success": jnp.sum(done & ep_reached.all(-1)),
+            "collision_episodes": jnp.sum(done & ep_collided),
+        }
+        ts = ts.replace(
+            buffer=buffer_add(ts.buffer, tr),
+            env_state=env_state,
+            obs=obs,
+            key=key,
+            env_steps=ts.env_steps + e,
+            ep_return=jnp.where(done, 0.0, ep_return),
+            ep_reached=jnp.where(done[:, None], False, ep_reached),
+            ep_collided=jnp.where(done, False, ep_collided),
+        )
+        return ts, stats
+
+    def iteration(ts: TrainState, hp: HParams, learn: bool):
+        ts, stats = jax.lax.scan(
+            lambda c, _: env_step(c, learn), ts, None, length=config.steps_per_iter
+        )
+        stats = jax.tree.map(lambda x: x.sum(0), stats)
+        if not learn:
+            return ts.replace(iters=ts.iters + 1), (stats, {})
+
+        def one_update(carry, _):
+            algo_state, key = carry
+            key, k_s, k_u = jax.random.split(key, 3)
+            batch = buffer_sample(ts.buffer, k_s, config.batch_size)
+            algo_state, m = algo.update(algo_state, batch, k_u, hp)
+            return (algo_state, key), m
+
+        key, k_up = jax.random.split(ts.key)
+        (algo_state, _), m = jax.lax.scan(
+            one_update, (ts.algo, k_up), None, length=config.updates_per_iter
+        )
+        m = jax.tree.map(lambda x: x.mean(0), m)
+        return ts.replace(algo=algo_state, key=key, iters=ts.iters + 1), (stats, m)
+
+    def warmup(ts: TrainState, hp: HParams) -> TrainState:
+        if config.warmup_iters == 0:
+            return ts
+        ts, _ = jax.lax.scan(
+            lambda c, _: iteration(c, hp, False), ts, None, length=config.warmup_iters
+        )
+        return ts
+
+    def chunk(ts: TrainState, hp: HParams) -> tuple[TrainState, dict[str, jax.Array]]:
+        ts, (stats, m) = jax.lax.scan(
+            lambda c, _: iteration(c, hp, True), ts, None, length=config.iters_per_chunk
+        )
+        stats = jax.tree.map(lambda x: x.sum(0), stats)
+        episodes = jnp.maximum(stats["episodes"], 1)
+        metrics = {
+            "env_steps": ts.env_steps,
+            "updates": ts.algo.updates,
+            "episodes": stats["episodes"],
+            "return": stats["return"] / episodes,
+            "success": stats["success"] / episodes,
+            "collision_episodes": stats["collision_episodes"] / episodes,
+            "alpha": m["alpha"][-1],
+            **{k: v.mean(0) for k, v in m.items() if k != "alpha"},
+        }
+        return ts, metrics
+
+    def train(key: jax.Array, hp: HParams) -> tuple[TrainState, dict[str, jax.Array]]:
+        ts = warmup(init(key, hp), hp)
+        return jax.lax.scan(lambda c, _: chunk(c, hp), ts, None, length=config.num_chunks)
+
+    def evaluate_state(ts: TrainState) -> dict[str, jax.Array]:
+        actor = algo.actor_params(ts.algo)
+        return evaluate(
+            lambda k, obs, s: algo.deterministic(actor, obs), p, config.eval_episodes
+        )
+
+    return Trainer(config, algo, init, warmup, chunk, train, evaluate_state)
