@@ -3,7 +3,8 @@
     python -m experiments.train --preset cpu --seeds 4 --out runs/NAME [--resume] [--FIELD VALUE]
 
 Every ``TrainConfig`` field is a flag (``--help`` lists them; the preset sets the defaults).
-Writes ``config.json``, ``metrics.csv`` (per chunk and seed), ``reward_curve.png``, orbax
+Writes ``config.json``, ``metrics.csv`` (per chunk and seed), ``eval.csv`` (held-out evaluation
+at each checkpoint), ``reward_curve.png``, orbax
 checkpoints under ``checkpoints/`` and ``eval.json``. With several devices the seeds are sharded
 along a ``seed`` mesh axis; across processes, pass ``--coordinator HOST:PORT --num-processes P
 --process-id I`` to every process (JAX's multi-controller runtime).
@@ -161,7 +162,9 @@ def run(
         return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
 
     keys = place(np.stack([np.asarray(jax.random.PRNGKey(config.seed + s)) for s in range(seeds)]))
-    hp = jax.tree.map(lambda v: place(np.full((seeds,), v, np.float32)), config.default_hparams())
+    hp = jax.tree.map(
+        lambda v: place(np.full((seeds,), v, np.asarray(v).dtype)), config.default_hparams()
+    )
     vjit = (lambda f: jax.jit(jax.vmap(f))) if sharding is None else (
         lambda f: jax.jit(jax.vmap(f), out_shardings=sharding))
     init_fn, warm_fn = vjit(trainer.init), vjit(trainer.warmup)
@@ -186,10 +189,15 @@ def run(
                 with open(csv_path) as f:
                     rows = [r for r in csv.DictReader(f) if int(r["chunk"]) < start_chunk]
                 _write_csv(csv_path, rows, mode="w")
+            if lead and (out / "eval.csv").exists():
+                with open(out / "eval.csv") as f:
+                    rows = [r for r in csv.DictReader(f) if int(r["chunk"]) < start_chunk]
+                _write_csv(out / "eval.csv", rows, mode="w")
     if state is None:
         state = warm_fn(init_fn(keys, hp), hp)
-        if lead and csv_path.exists():
-            csv_path.unlink()
+        if lead:
+            csv_path.unlink(missing_ok=True)
+            (out / "eval.csv").unlink(missing_ok=True)
     if lead:
         (out / "config.json").write_text(json.dumps(meta, indent=2))
 
@@ -221,6 +229,12 @@ def run(
         if done % config.eval_every_chunks == 0 or done == total or done == stop:
             last_eval = _to_host(eval_fn(state))
             ckpt.save(done, state, meta, {"eval_success": float(last_eval["success"].mean())})
+            if lead:
+                ev_rows = _scalar_rows(last_eval, c, steps_per_s, config.num_robots)
+                for r in ev_rows:
+                    r["env_steps"] = float(m["env_steps"][r["seed"]])
+                    r.pop("steps_per_s")
+                _write_csv(out / "eval.csv", ev_rows)
     bar.close()
     ckpt.close()
     if last_eval is None:

@@ -37,6 +37,10 @@ class HParams:
     """Discount factor of Eq. (6)."""
     reward_scale: float | jnp.ndarray
     """Rewards are multiplied by this before the TD target (the paper's "reward scaling")."""
+    env: EnvParams
+    """The world the learner trains in; its non-static fields (reward weights, radii, ...) may be
+    traced too, e.g. to sweep the collision penalty in one program. Evaluation always uses
+    ``TrainConfig.env``."""
 
 
 @dataclass(frozen=True)
@@ -141,6 +145,7 @@ class TrainConfig:
             lr_alpha=jnp.float32(self.lr_alpha),
             gamma=jnp.float32(self.gamma),
             reward_scale=jnp.float32(self.reward_scale),
+            env=self.env,
         )
 
     def validate(self) -> None:

@@ -65,7 +65,7 @@ def make_train(
 
     def init(key: jax.Array, hp: HParams) -> TrainState:
         k_algo, k_env, k_run = jax.random.split(key, 3)
-        obs, env_state = env.reset_batch(k_env, p, e)
+        obs, env_state = env.reset_batch(k_env, hp.env, e)
         example = Transition(
             gstate=jnp.zeros((env.global_state_dim(p),)),
             obs=obs[0],
@@ -88,19 +88,20 @@ def make_train(
             ep_collided=jnp.zeros((e,), bool),
         )
 
-    def env_step(ts: TrainState, learn: bool):
+    def env_step(ts: TrainState, hp: HParams, learn: bool):
+        pe = hp.env
         key, k_act, k_env = jax.random.split(ts.key, 3)
         if learn:
             action = algo.explore(ts.algo, ts.obs, k_act)
         else:
             action = jax.random.uniform(k_act, (e, n, 2), minval=-1.0, maxval=1.0)
-        obs, env_state, reward, term, trunc, info = env.step_batch(k_env, ts.env_state, action, p)
+        obs, env_state, reward, term, trunc, info = env.step_batch(k_env, ts.env_state, action, pe)
         tr = Transition(
-            gstate=gstate(ts.env_state, p),
+            gstate=gstate(ts.env_state, pe),
             obs=ts.obs,
             action=action,
             reward=reward,
-            next_gstate=gstate(info["final_state"], p),
+            next_gstate=gstate(info["final_state"], pe),
             next_obs=info["final_obs"],
             terminated=term,
         )
@@ -128,7 +129,7 @@ def make_train(
 
     def iteration(ts: TrainState, hp: HParams, learn: bool):
         ts, stats = jax.lax.scan(
-            lambda c, _: env_step(c, learn), ts, None, length=config.steps_per_iter
+            lambda c, _: env_step(c, hp, learn), ts, None, length=config.steps_per_iter
         )
         stats = jax.tree.map(lambda x: x.sum(0), stats)
         if not learn:
