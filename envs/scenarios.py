@@ -15,6 +15,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 __all__ = [
     "SCENARIOS",
@@ -58,10 +59,10 @@ def random(
 ) -> tuple[jax.Array, jax.Array]:
     """Starts and goals uniform in the arena; starts pairwise >= ``min_separation``, goals too.
 
-    ``max_tries`` candidates per robot (default ``4 + 2 * num_robots``).
+    ``max_tries`` candidates per robot (default ``16 + 4 * num_robots``).
     """
     if max_tries is None:
-        max_tries = 4 + 2 * num_robots
+        max_tries = 16 + 4 * num_robots
     ks, kg = jax.random.split(key)
     starts = _place_apart(ks, num_robots, arena_half_size, min_separation, max_tries)
     goals = _place_apart(kg, num_robots, arena_half_size, min_separation, max_tries)
@@ -119,7 +120,7 @@ def bilateral(
         raise ValueError(f"bilateral: num_robots must be even and >= 4, got {num_robots}")
     per_side = num_robots // 2
     rows = math.ceil(per_side / 2)
-    ys = (jnp.arange(rows) - (rows - 1) / 2) * 0.4
+    ys = (np.arange(rows) - (rows - 1) / 2) * 0.4
     left = jnp.array([[x, float(y)] for y in ys for x in (-0.7, -0.35)][:per_side])
     right = left * jnp.array([-1.0, 1.0])
     starts = jnp.concatenate([left, right], axis=0)

@@ -121,7 +121,12 @@ def validate_params(params: EnvParams) -> None:
 
     for name in ("num_robots", "num_neighbors", "index_slots", "episode_length"):
         value = getattr(params, name)
-        if _concrete(value) and not isinstance(value, int | np.integer):
+        if not _concrete(value):
+            continue
+        integral = isinstance(value, int | np.integer) or (
+            np.ndim(value) == 0 and np.issubdtype(np.asarray(value).dtype, np.integer)
+        )
+        if not integral:
             raise TypeError(f"EnvParams.{name} must be an int, got {type(value).__name__}")
     check("num_robots", lambda v: v >= 1, ">= 1")
     check("num_neighbors", lambda v: v >= 0, ">= 0")
@@ -135,10 +140,9 @@ def validate_params(params: EnvParams) -> None:
         "goal_radius",
         "safe_distance",
         "r_th",
-        "sensing_radius",
     ):
-        check(name, lambda v: np.isfinite(v) & (v > 0) | (v == np.inf), "positive")
-    check("arena_half_size", np.isfinite, "finite")
+        check(name, lambda v: np.isfinite(v) & (v > 0), "positive and finite")
+    check("sensing_radius", lambda v: (v > 0) & ~np.isnan(v), "positive (inf: unlimited)")
     check("damping", lambda v: (v >= 0) & (v < 1), "in [0, 1)")
     for name in (
         "goal_reward",
@@ -149,14 +153,15 @@ def validate_params(params: EnvParams) -> None:
     ):
         check(name, np.isfinite, "finite")
     if all(_concrete(getattr(params, f)) for f in ("arena_half_size", "safe_distance")):
-        # Hexagonal packing of discs of diameter safe_distance in the arena grown by a radius.
-        side = 2 * float(params.arena_half_size) + float(params.safe_distance)
+        # 40% of the hexagonal-packing count of discs of diameter safe_distance in the arena:
+        # the rejection sampler of scenarios.random separates that many reliably.
+        side = 2 * float(params.arena_half_size)
         capacity = 0.9069 * side**2 / (math.pi * (float(params.safe_distance) / 2) ** 2)
-        if params.num_robots > 0.5 * capacity:
+        if params.num_robots > 0.4 * capacity:
             raise ValueError(
                 f"EnvParams: arena_half_size={params.arena_half_size} is too small to place "
                 f"num_robots={params.num_robots} robots safe_distance={params.safe_distance} apart "
-                f"(at most {int(0.5 * capacity)} fit reliably)"
+                f"(at most {int(0.4 * capacity)} fit reliably)"
             )
 
 
