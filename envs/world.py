@@ -17,7 +17,15 @@ from flax import struct
 
 from envs import scenarios as _scen
 
-__all__ = ["EnvParams", "EnvState", "MultiRobotEnv", "obs_dim", "obs_layout", "validate_params"]
+__all__ = [
+    "EnvParams",
+    "EnvState",
+    "MultiRobotEnv",
+    "obs_dim",
+    "obs_layout",
+    "validate_params",
+    "validate_scene",
+]
 
 
 @struct.dataclass
@@ -165,7 +173,7 @@ def validate_params(params: EnvParams) -> None:
             )
 
 
-def _validate_scene(starts: Any, goals: Any, params: EnvParams) -> None:
+def validate_scene(starts: Any, goals: Any, params: EnvParams) -> None:
     """Checks concrete starts/goals: shape, finiteness, inside the arena, pairwise separation."""
     n = params.num_robots
     for name, arr in (("starts", starts), ("goals", goals)):
@@ -236,7 +244,7 @@ class MultiRobotEnv:
     ) -> tuple[jax.Array, EnvState]:
         """Starts from a given scene (``[N, 2]`` each) at zero velocity; validated when concrete."""
         validate_params(params)
-        _validate_scene(starts, goals, params)
+        validate_scene(starts, goals, params)
         return self._start(
             jnp.asarray(starts, jnp.float32), jnp.asarray(goals, jnp.float32), params
         )

@@ -53,7 +53,7 @@ def make_network(config: TrainConfig, obs_dim: int, gstate_dim: int) -> ActorCri
         gstate_dim=gstate_dim,
         actor_hidden=config.actor_hidden,
         critic_hidden=config.critic_hidden,
-        critic_heads=1 if config.critic_mode == "team" else config.num_robots,
+        critic_mode=config.critic_mode,
         share_actor=config.share_actor_params,
         log_std_min=config.log_std_min,
         log_std_max=config.log_std_max,
@@ -135,10 +135,17 @@ def make_masac(config: TrainConfig, obs_dim: int, gstate_dim: int) -> Algorithm:
         else:
 
             def skip(_):
-                zeros = {"actor_loss": jnp.zeros(()), "entropy": jnp.zeros((n,)),
-                         "alpha_loss": jnp.zeros(())}
-                return (state.actor_params, state.actor_opt, state.log_alpha,
-                        state.alpha_opt), zeros
+                zeros = {
+                    "actor_loss": jnp.zeros(()),
+                    "entropy": jnp.zeros((n,)),
+                    "alpha_loss": jnp.zeros(()),
+                }
+                return (
+                    state.actor_params,
+                    state.actor_opt,
+                    state.log_alpha,
+                    state.alpha_opt,
+                ), zeros
 
             (actor_params, actor_opt, log_alpha, alpha_opt), a_aux = jax.lax.cond(
                 state.updates % config.actor_delay == 0, actor_and_alpha, skip, None

@@ -69,9 +69,11 @@ class TrainConfig:
     """Hidden widths of each decentralized actor (paper: [500, 128])."""
     critic_hidden: tuple[int, ...] = (1024, 512, 300)
     """Hidden widths of each of the twin centralized critics (paper: [1024, 512, 300])."""
-    critic_mode: Literal["per_robot", "team"] = "per_robot"
+    critic_mode: Literal["per_robot", "ego", "team"] = "per_robot"
     """``per_robot``: one Q head per robot on its own reward r_i (Eq. (6) and Algorithm 1's
-    theta_i); ``team``: one Q of the summed reward with the summed entropy bonus."""
+    theta_i); ``ego``: the same per-robot Q, one network shared by the robots, each reading the
+    joint input reordered so that it comes first; ``team``: one Q of the summed reward with the
+    summed entropy bonus."""
     share_actor_params: bool = False
     """One actor network for all robots (with the index code in the observation) instead of N."""
     actor_delay: int = 1
@@ -151,19 +153,31 @@ class TrainConfig:
     def validate(self) -> None:
         """Raises ``ValueError`` naming the field for any out-of-range value (before tracing)."""
         validate_params(self.env)
-        positive = ("num_envs", "total_env_steps", "steps_per_iter", "updates_per_iter",
-                    "iters_per_chunk", "buffer_size", "batch_size", "actor_delay",
-                    "eval_episodes", "eval_every_chunks")
+        positive = (
+            "num_envs",
+            "total_env_steps",
+            "steps_per_iter",
+            "updates_per_iter",
+            "iters_per_chunk",
+            "buffer_size",
+            "batch_size",
+            "actor_delay",
+            "eval_episodes",
+            "eval_every_chunks",
+        )
         for name in positive:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"TrainConfig.{name} must be an int >= 1, got {value!r}")
         if not isinstance(self.warmup_env_steps, int) or self.warmup_env_steps < 0:
-            raise ValueError(f"TrainConfig.warmup_env_steps must be an int >= 0, "
-                             f"got {self.warmup_env_steps!r}")
+            raise ValueError(
+                f"TrainConfig.warmup_env_steps must be an int >= 0, got {self.warmup_env_steps!r}"
+            )
         if self.batch_size > self.capacity:
-            raise ValueError(f"TrainConfig.batch_size={self.batch_size} exceeds the replay "
-                             f"capacity {self.capacity}")
+            raise ValueError(
+                f"TrainConfig.batch_size={self.batch_size} exceeds the replay "
+                f"capacity {self.capacity}"
+            )
         if max(self.warmup_env_steps, self.env_steps_per_iter) < self.batch_size:
             raise ValueError(
                 f"TrainConfig.warmup_env_steps={self.warmup_env_steps} must be >= batch_size="
@@ -172,11 +186,14 @@ class TrainConfig:
         for name in ("actor_hidden", "critic_hidden"):
             widths = getattr(self, name)
             if not widths or any(int(w) < 1 for w in widths):
-                raise ValueError(f"TrainConfig.{name} must be non-empty positive widths, "
-                                 f"got {widths!r}")
-        if self.critic_mode not in ("per_robot", "team"):
-            raise ValueError(f"TrainConfig.critic_mode must be 'per_robot' or 'team', "
-                             f"got {self.critic_mode!r}")
+                raise ValueError(
+                    f"TrainConfig.{name} must be non-empty positive widths, got {widths!r}"
+                )
+        if self.critic_mode not in ("per_robot", "ego", "team"):
+            raise ValueError(
+                f"TrainConfig.critic_mode must be 'per_robot', 'ego' or 'team', "
+                f"got {self.critic_mode!r}"
+            )
         checks = {
             "tau": (0 < self.tau <= 1, "in (0, 1]"),
             "alpha_init": (self.alpha_init > 0, "> 0"),

@@ -2,8 +2,9 @@
 
 ``critic_mode="per_robot"`` keeps one Q head per robot trained on its own reward ``r_i`` with its
 own temperature in the entropy bonus (Eq. (6)-(7) read with Algorithm 1's per-robot critics
-``theta_i``); ``"team"`` trains one Q of the summed reward with the summed entropy bonus (the text's
-"total Q values" reading). In the actor loss, robot i's fresh reparameterized action replaces only
+``theta_i``); ``"ego"`` is the same per-robot Q with one network shared by all robots, each
+evaluating it on the joint input reordered so that it comes first; ``"team"`` trains one Q of the
+summed reward with the summed entropy bonus (the text's "total Q values" reading). In the actor loss, robot i's fresh reparameterized action replaces only
 its own entry of the stored joint action (Eq. (9)).
 """
 
@@ -35,7 +36,7 @@ def make_losses(
         """Eq. (6)-(8): twin soft TD error against the min of the target twins."""
         alpha = jnp.exp(log_alpha)  # [N]
         next_a, next_logp = net.sample(actor_params, batch.next_obs, key)  # [B,N,2], [B,N]
-        q_next = net.q(target_params, batch.next_gstate, batch.next_obs, next_a)  # [2,B,H]
+        q_next = net.q_all(target_params, batch.next_gstate, batch.next_obs, next_a)  # [2,B,H]
         q_next = q_next.min(axis=0)  # [B, H]
         reward = batch.reward * hp.reward_scale  # [B, N]
         if team:
@@ -46,7 +47,7 @@ def make_losses(
             soft_v = q_next - alpha * next_logp  # [B, N]
             mask = (1.0 - batch.terminated.astype(jnp.float32))[:, None]
         target = jax.lax.stop_gradient(reward + hp.gamma * mask * soft_v)
-        q = net.q(critic_params, batch.gstate, batch.obs, batch.action)  # [2, B, H]
+        q = net.q_all(critic_params, batch.gstate, batch.obs, batch.action)  # [2, B, H]
         q = q[..., 0] if team else q
         loss = jnp.mean(jnp.sum((q - target[None]) ** 2, axis=0))
         return loss, {"critic_loss": loss, "q_mean": q.mean()}
@@ -56,11 +57,11 @@ def make_losses(
         alpha = jax.lax.stop_gradient(jnp.exp(log_alpha))  # [N]
         a_new, logp = net.sample(actor_params, batch.obs, key)  # [B,N,2], [B,N]
         n = a_new.shape[-2]
-        eye = jnp.eye(n, dtype=bool)[:, None, :, None]  # [N(i), 1, N, 1]
-        joint = jnp.where(eye, a_new[None], batch.action[None])  # [N(i), B, N, 2]
-        q = jax.vmap(lambda a: net.q(critic_params, batch.gstate, batch.obs, a))(joint)
-        q = q.min(axis=1)  # [N(i), B, H]
-        q_i = q[..., 0] if team else q[jnp.arange(n), :, jnp.arange(n)]  # [N(i), B]
+        q_i = []
+        for i in range(n):  # robot i's fresh action replaces only its own stored one
+            joint = batch.action.at[:, i].set(a_new[:, i])
+            q_i.append(net.q_of(critic_params, batch.gstate, batch.obs, joint, i).min(axis=0))
+        q_i = jnp.stack(q_i)  # [N, B]
         per_robot = jnp.mean(alpha[:, None] * logp.T - q_i, axis=1)  # [N]
         loss = per_robot.sum()
         return loss, {"actor_loss": loss, "entropy": -logp.mean(axis=0), "logp": logp}

@@ -51,7 +51,10 @@ def squashed_gaussian(mean: jax.Array, log_std: jax.Array) -> distrax.Distributi
 
 
 class Critic(nn.Module):
-    """One soft Q network: ``(global_state, obs [N, d], action [N, 2])`` -> ``[heads]``."""
+    """One soft Q network: ``(global_state, obs [N, d], action [N, 2])`` -> ``[heads]``.
+
+    Its first layer reads the concatenation, so the joint action enters linearly before the
+    non-linearities (the usual centralized-critic form)."""
 
     hidden: Sequence[int]
     heads: int
@@ -79,7 +82,7 @@ class ActorCritic:
         gstate_dim: int,
         actor_hidden: Sequence[int],
         critic_hidden: Sequence[int],
-        critic_heads: int,
+        critic_mode: str = "per_robot",
         share_actor: bool = False,
         log_std_min: float = -5.0,
         log_std_max: float = 2.0,
@@ -89,7 +92,9 @@ class ActorCritic:
         self.gstate_dim = gstate_dim
         self.num_actors = 1 if share_actor else num_robots
         self.actor = Actor(tuple(actor_hidden), 2, log_std_min, log_std_max)
-        self.critic = Critic(tuple(critic_hidden), critic_heads)
+        self.critic_mode = critic_mode
+        heads = num_robots if critic_mode == "per_robot" else 1
+        self.critic = Critic(tuple(critic_hidden), heads)
 
     def init(self, key: jax.Array) -> tuple[dict, dict]:
         ka, kc = jax.random.split(key)
@@ -125,6 +130,31 @@ class ActorCritic:
         """``tanh(mean)``, the evaluation action."""
         return jnp.tanh(self.actor_dist(actor_params, obs)[0])
 
-    def q(self, critic_params: dict, gstate: jax.Array, obs: jax.Array, action: jax.Array):
-        """Both twin Q values, ``[2, ..., heads]``."""
-        return jax.vmap(self.critic.apply, (0, None, None, None))(critic_params, gstate, obs, action)
+    def _ego(self, gstate: jax.Array, obs: jax.Array, action: jax.Array, i):
+        """Reorders robots so that robot ``i`` comes first (its own frame of the joint input)."""
+        n = self.num_robots
+        idx = (i + jnp.arange(n)) % n
+        lead = gstate.shape[:-1]
+        blocks = gstate.reshape(lead + (-1, n, 2))[..., idx, :]  # [.., pos/goal/vel, N, 2]
+        return blocks.reshape(lead + (-1,)), obs[..., idx, :], action[..., idx, :]
+
+    def q_all(self, critic_params: dict, gstate: jax.Array, obs: jax.Array, action: jax.Array):
+        """Both twins' Q values ``[2, ..., H]``: H = N per-robot values, 1 for ``team``."""
+        apply = jax.vmap(self.critic.apply, (0, None, None, None))
+        if self.critic_mode != "ego":
+            return apply(critic_params, gstate, obs, action)
+        qs = [
+            apply(critic_params, *self._ego(gstate, obs, action, i))[..., 0]
+            for i in range(self.num_robots)
+        ]
+        return jnp.stack(qs, axis=-1)
+
+    def q_of(
+        self, critic_params: dict, gstate: jax.Array, obs: jax.Array, action: jax.Array, i: int
+    ) -> jax.Array:
+        """Robot ``i``'s twin Q values ``[2, ...]`` (the team Q for ``team``)."""
+        apply = jax.vmap(self.critic.apply, (0, None, None, None))
+        if self.critic_mode == "ego":
+            return apply(critic_params, *self._ego(gstate, obs, action, i))[..., 0]
+        q = apply(critic_params, gstate, obs, action)
+        return q[..., 0] if self.critic_mode == "team" else q[..., i]

@@ -43,7 +43,12 @@ def _batch(key, config=TINY, b=8):
 def test_presets_paper_matches_table_ii():
     p = PRESETS["paper"]
     assert (p.alpha_init, p.lr_actor, p.lr_critic, p.tau, p.batch_size) == (
-        0.01, 1e-3, 1e-3, 0.005, 2048)
+        0.01,
+        1e-3,
+        1e-3,
+        0.005,
+        2048,
+    )
     assert p.total_env_steps == 50_000 * 50 and p.warmup_env_steps == 1_000 * 50
     assert p.buffer_size == 1_000_000 and p.env.episode_length == 50
     assert (p.steps_per_iter, p.updates_per_iter, p.actor_delay) == (50, 50, 1)
@@ -71,8 +76,15 @@ def test_config_roundtrip_and_validation():
 
 
 def test_buffer_ring_and_sampling():
-    example = Transition(jnp.zeros(3), jnp.zeros((2, 4)), jnp.zeros((2, 2)), jnp.zeros(2),
-                         jnp.zeros(3), jnp.zeros((2, 4)), jnp.zeros((), bool))
+    example = Transition(
+        jnp.zeros(3),
+        jnp.zeros((2, 4)),
+        jnp.zeros((2, 2)),
+        jnp.zeros(2),
+        jnp.zeros(3),
+        jnp.zeros((2, 4)),
+        jnp.zeros((), bool),
+    )
     buf = buffer_init(example, 6)
     for i in range(4):  # 4 writes of 2 -> wraps once
         batch = jax.tree.map(lambda x: jnp.full((2,) + x.shape, i, x.dtype), example)
@@ -83,7 +95,7 @@ def test_buffer_ring_and_sampling():
     assert set(np.unique(s.reward).tolist()) <= {1.0, 2.0, 3.0}
 
 
-@pytest.mark.parametrize("mode", ["per_robot", "team"])
+@pytest.mark.parametrize("mode", ["per_robot", "ego", "team"])
 def test_critic_target_bootstraps_truncation_not_termination(mode):
     cfg = dataclasses.replace(TINY, critic_mode=mode)
     env = MultiRobotEnv()
@@ -104,27 +116,37 @@ def test_critic_target_bootstraps_truncation_not_termination(mode):
     assert not jnp.allclose(loss(st.target_critic_params, False), loss(other_target, False))
 
 
-def test_actor_loss_replaces_only_own_action():
+@pytest.mark.parametrize("mode", ["per_robot", "ego"])
+def test_actor_loss_replaces_only_own_action(mode):
     """Robot i's actor gradient must not depend on its own stored action (it is replaced)."""
-    cfg = TINY
+    cfg = dataclasses.replace(TINY, critic_mode=mode)
     env = MultiRobotEnv()
     algo = make_masac(cfg, env.obs_dim(cfg.env), env.global_state_dim(cfg.env))
     st = algo.init(jax.random.PRNGKey(0), cfg.default_hparams())
-    _, actor_loss, _ = make_losses(algo.network, "per_robot", -2.0)
+    _, actor_loss, _ = make_losses(algo.network, mode, -2.0)
     batch = _batch(jax.random.PRNGKey(1))
     key = jax.random.PRNGKey(3)
 
     def grad_of_actor(i, action):
-        g = jax.grad(lambda p: actor_loss(p, st.critic_params, st.log_alpha,
-                                          batch.replace(action=action), key)[0])(st.actor_params)
+        g = jax.grad(
+            lambda p: actor_loss(
+                p, st.critic_params, st.log_alpha, batch.replace(action=action), key
+            )[0]
+        )(st.actor_params)
         return jax.tree.map(lambda x: x[i], g)
 
     moved = batch.action.at[:, 0].set(-batch.action[:, 0])
-    same = jax.tree.map(lambda a, b: jnp.allclose(a, b, atol=1e-6), grad_of_actor(0, batch.action),
-                        grad_of_actor(0, moved))
+    same = jax.tree.map(
+        lambda a, b: jnp.allclose(a, b, atol=1e-6),
+        grad_of_actor(0, batch.action),
+        grad_of_actor(0, moved),
+    )
     assert all(jax.tree.leaves(same))
-    diff = jax.tree.map(lambda a, b: jnp.allclose(a, b, atol=1e-6), grad_of_actor(1, batch.action),
-                        grad_of_actor(1, moved))
+    diff = jax.tree.map(
+        lambda a, b: jnp.allclose(a, b, atol=1e-6),
+        grad_of_actor(1, batch.action),
+        grad_of_actor(1, moved),
+    )
     assert not all(jax.tree.leaves(diff))
 
 
@@ -147,11 +169,13 @@ def test_train_shapes_finite_and_deterministic(tiny_run):
         assert np.all(np.isfinite(leaf))
     assert int(s1.env_steps) == TINY.warmup_iters * 4 + TINY.num_iters * 4
     assert int(s1.algo.updates) == TINY.num_iters * TINY.updates_per_iter
-    same = jax.tree.map(lambda a, b: np.array_equal(a, b), s1.algo.actor_params,
-                        s2.algo.actor_params)
+    same = jax.tree.map(
+        lambda a, b: np.array_equal(a, b), s1.algo.actor_params, s2.algo.actor_params
+    )
     assert all(jax.tree.leaves(same))
-    differ = jax.tree.map(lambda a, b: np.array_equal(a, b), s1.algo.actor_params,
-                          s3.algo.actor_params)
+    differ = jax.tree.map(
+        lambda a, b: np.array_equal(a, b), s1.algo.actor_params, s3.algo.actor_params
+    )
     assert not any(jax.tree.leaves(differ))
     assert not np.array_equal(s1.buffer.data.obs, s3.buffer.data.obs)
 
@@ -167,8 +191,11 @@ def test_vmap_over_seeds_and_alpha_init(tiny_run):
     assert metrics["alpha"].shape == (4, TINY.num_chunks, 3)
     # Seed/alpha 0 of the vmapped program equals the unbatched run.
     single, _ = jax.jit(tr.train)(keys[0], jax.tree.map(lambda v: v[0], hps))
-    close = jax.tree.map(lambda a, b: np.allclose(a[0], b, atol=1e-5),
-                         states.algo.actor_params, single.algo.actor_params)
+    close = jax.tree.map(
+        lambda a, b: np.allclose(a[0], b, atol=1e-5),
+        states.algo.actor_params,
+        single.algo.actor_params,
+    )
     assert all(jax.tree.leaves(close))
 
 
@@ -192,6 +219,32 @@ def test_evaluate_runs_and_uses_deterministic_policy(tiny_run):
     ts = jax.jit(tr.init)(jax.random.PRNGKey(0), hp)
     ev = jax.jit(tr.evaluate)(ts)
     ev2 = jax.jit(tr.evaluate)(ts)
-    assert set(ev) >= {"success", "collisions", "collision_episode", "total_distance",
-                       "total_time", "total_reward", "min_distance"}
+    assert set(ev) >= {
+        "success",
+        "collisions",
+        "collision_episode",
+        "total_distance",
+        "total_time",
+        "total_reward",
+        "min_distance",
+    }
     assert all(float(ev[k]) == float(ev2[k]) for k in ev)
+
+
+def test_ego_critic_is_robot_permutation_equivariant():
+    """Q_i of the ego critic depends on which robot is i, not on the robots' order."""
+    cfg = dataclasses.replace(TINY, critic_mode="ego")
+    env = MultiRobotEnv()
+    algo = make_masac(cfg, env.obs_dim(cfg.env), env.global_state_dim(cfg.env))
+    st = algo.init(jax.random.PRNGKey(0), cfg.default_hparams())
+    b = _batch(jax.random.PRNGKey(1))
+    net = algo.network
+    q = net.q_all(st.critic_params, b.gstate, b.obs, b.action)  # [2, B, N]
+    perm = jnp.array([1, 2, 0])  # a cyclic relabelling keeps every robot's ego ordering
+    gs = b.gstate.reshape(b.gstate.shape[0], -1, 3, 2)[:, :, perm].reshape(b.gstate.shape)
+    qp = net.q_all(st.critic_params, gs, b.obs[:, perm], b.action[:, perm])
+    assert np.allclose(qp, q[..., perm], atol=1e-5)
+    for i in range(3):
+        assert np.allclose(
+            net.q_of(st.critic_params, b.gstate, b.obs, b.action, i), q[..., i], atol=1e-6
+        )
