@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m experiments.demo --out out/demo
+	$(PY) -m experiments.plan --scenario crossing --out out/demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q -x --durations=15

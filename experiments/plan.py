@@ -47,8 +47,9 @@ def _frontend(name: str):
         from masac_jax.policy import load_policy
 
         return load_policy(path), f"MASAC ({path.name})"
-    raise SystemExit(f"--frontend must be one of {FRONTENDS} or a training run directory, "
-                     f"got {name!r}")
+    raise SystemExit(
+        f"--frontend must be one of {FRONTENDS} or a training run directory, got {name!r}"
+    )
 
 
 def _colors(n: int):
@@ -72,8 +73,17 @@ def draw_trajectories(res, goals, h, path, title, boxes=False, half=(0.1, 0.1)):
         ax.plot(*goals[i], "*", color=c, ms=15, mec="k")
         if boxes:
             for p in wp[i, ::2]:
-                ax.add_patch(Rectangle(p - np.asarray(half), 2 * half[0], 2 * half[1],
-                                       fill=False, lw=0.4, color=c, alpha=0.5))
+                ax.add_patch(
+                    Rectangle(
+                        p - np.asarray(half),
+                        2 * half[0],
+                        2 * half[1],
+                        fill=False,
+                        lw=0.4,
+                        color=c,
+                        alpha=0.5,
+                    )
+                )
     ax.plot([], [], "k--", lw=1.0, label="front-end waypoints")
     ax.plot([], [], "k-", lw=2.0, label="smooth trajectory")
     ax.plot([], [], "ks", label="start")
@@ -105,8 +115,15 @@ def draw_profile(res, robot, path, title):
     for ax, name, (tc, yc), yf in zip(axes, names, coarse, fine, strict=True):
         for k, (axis, c) in enumerate((("x", "tab:blue"), ("y", "tab:red"))):
             style = "steps-post" if name.startswith(("acc", "jerk")) else "default"
-            ax.plot(tc, yc[:, k], "--", color=c, lw=1.0, drawstyle=style,
-                    label=f"{axis}: waypoint finite differences")
+            ax.plot(
+                tc,
+                yc[:, k],
+                "--",
+                color=c,
+                lw=1.0,
+                drawstyle=style,
+                label=f"{axis}: waypoint finite differences",
+            )
             ax.plot(t, yf[:, k], "-", color=c, lw=1.8, label=f"{axis}: smooth trajectory")
         ax.set_ylabel(name)
         ax.grid(alpha=0.3)
@@ -134,8 +151,9 @@ def draw_animation(res, goals, h, radius, path, frames=60):
     for i, c in enumerate(cols):
         ax.plot(pos[i, :, 0], pos[i, :, 1], "-", color=c, lw=0.8, alpha=0.4)
         ax.plot(*goals[i], "*", color=c, ms=12, mec="k")
-    circles = [ax.add_patch(Circle(pos[i, 0], radius, color=c, alpha=0.55))
-               for i, c in enumerate(cols)]
+    circles = [
+        ax.add_patch(Circle(pos[i, 0], radius, color=c, alpha=0.55)) for i, c in enumerate(cols)
+    ]
     label = ax.set_title("")
 
     def update(f):
@@ -157,20 +175,25 @@ def _load_scene(path: Path):
 
 
 def _jsonable(status) -> dict:
-    return {f.name: np.asarray(getattr(status, f.name)).tolist()
-            for f in dataclasses.fields(status)}
+    return {
+        f.name: np.asarray(getattr(status, f.name)).tolist() for f in dataclasses.fields(status)
+    }
 
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenario", default="crossing",
-                    help=f"one of {sorted(scenarios.SCENARIOS)}")
-    ap.add_argument("--scene-file", type=Path, default=None,
-                    help="JSON with 'starts' and 'goals' ([n_robots, 2] each)")
+    ap.add_argument("--scenario", default="crossing", help=f"one of {sorted(scenarios.SCENARIOS)}")
+    ap.add_argument(
+        "--scene-file",
+        type=Path,
+        default=None,
+        help="JSON with 'starts' and 'goals' ([n_robots, 2] each)",
+    )
     ap.add_argument("--robots", type=int, default=None, help="team size of a scaled scenario")
     ap.add_argument("--arena", type=float, default=None, help="arena half-size (m)")
-    ap.add_argument("--frontend", default="pretrained",
-                    help=f"one of {FRONTENDS} or a training run directory")
+    ap.add_argument(
+        "--frontend", default="pretrained", help=f"one of {FRONTENDS} or a training run directory"
+    )
     ap.add_argument("--backend", default="min_snap_corridor", help=f"one of {qp.METHODS}")
     ap.add_argument("--robot", type=int, default=0, help="robot of the profile figure")
     ap.add_argument("--boxes", action="store_true", help="draw the safety-zone boxes")
@@ -192,8 +215,9 @@ def main(argv: list[str] | None = None) -> dict:
         n, h = starts.shape[0], 1.0
     else:
         if args.scenario not in scenarios.SCENARIOS:
-            raise SystemExit(f"unknown scenario {args.scenario!r}; valid: "
-                             f"{sorted(scenarios.SCENARIOS)}")
+            raise SystemExit(
+                f"unknown scenario {args.scenario!r}; valid: {sorted(scenarios.SCENARIOS)}"
+            )
         n, h = scenarios.scenario_arena(args.scenario)
         fn = scenarios.get(args.scenario)
         if args.scenario == "random":
@@ -224,8 +248,15 @@ def main(argv: list[str] | None = None) -> dict:
         "plan": args.out / "plan.json",
     }
     opts = qp.SmoothOptions(**planner.backend_options)
-    draw_trajectories(res, goals_np, h, files["trajectories"], title, args.boxes,
-                      (opts.half_length, opts.half_width))
+    draw_trajectories(
+        res,
+        goals_np,
+        h,
+        files["trajectories"],
+        title,
+        args.boxes,
+        (opts.half_length, opts.half_width),
+    )
     robot = min(max(args.robot, 0), n - 1)
     draw_profile(res, robot, files["profile"], f"robot {robot}: {title}")
     draw_animation(res, goals_np, h, params.safe_distance / 2, files["animation"])
@@ -252,16 +283,24 @@ def main(argv: list[str] | None = None) -> dict:
     files["plan"].write_text(json.dumps(plan, indent=1))
 
     print(f"\n{title}  ({n} robots, planned in {elapsed:.1f} s including compilation)")
-    print(f"  front-end: success {fm['success']:.0f}, collisions {fm['collisions']:.0f}, "
-          f"total distance {fm['total_distance']:.3f} m, total time {fm['total_time']:.0f} steps")
-    print(f"  {'robot':>5} {'comfort':>10} {'smooth':>9} {'energy':>9} {'length':>8} "
-          f"{'converged':>9} {'violation':>9}")
+    print(
+        f"  front-end: success {fm['success']:.0f}, collisions {fm['collisions']:.0f}, "
+        f"total distance {fm['total_distance']:.3f} m, total time {fm['total_time']:.0f} steps"
+    )
+    print(
+        f"  {'robot':>5} {'comfort':>10} {'smooth':>9} {'energy':>9} {'length':>8} "
+        f"{'converged':>9} {'violation':>9}"
+    )
     for i in range(n):
-        print(f"  {i:>5} {bm['cost_comfort'][i]:>10.3e} {bm['cost_smooth'][i]:>9.3f} "
-              f"{bm['cost_energy'][i]:>9.3f} {bm['path_length'][i]:>8.3f} "
-              f"{bool(res.status.converged[i])!s:>9} {float(res.status.max_violation[i]):>9.2e}")
-    print(f"  min pairwise distance: waypoints {plan['min_distance_waypoints']:.3f} m, smooth "
-          f"{plan['min_distance_smooth']:.3f} m (safe distance {params.safe_distance} m)")
+        print(
+            f"  {i:>5} {bm['cost_comfort'][i]:>10.3e} {bm['cost_smooth'][i]:>9.3f} "
+            f"{bm['cost_energy'][i]:>9.3f} {bm['path_length'][i]:>8.3f} "
+            f"{bool(res.status.converged[i])!s:>9} {float(res.status.max_violation[i]):>9.2e}"
+        )
+    print(
+        f"  min pairwise distance: waypoints {plan['min_distance_waypoints']:.3f} m, smooth "
+        f"{plan['min_distance_smooth']:.3f} m (safe distance {params.safe_distance} m)"
+    )
     for k, v in files.items():
         print(f"  wrote {k:<12} {v}")
     return plan

@@ -44,8 +44,12 @@ def _parse(argv: list[str]):
     pre.add_argument("--seeds", type=int, default=1)
     pre.add_argument("--out", type=Path, default=None)
     pre.add_argument("--resume", action="store_true")
-    pre.add_argument("--max-chunks", type=int, default=None,
-                     help="stop after this many chunks in this invocation (resume later)")
+    pre.add_argument(
+        "--max-chunks",
+        type=int,
+        default=None,
+        help="stop after this many chunks in this invocation (resume later)",
+    )
     pre.add_argument("--no-progress", action="store_true")
     pre.add_argument("--coordinator", default=None, help="HOST:PORT of process 0")
     pre.add_argument("--num-processes", type=int, default=1)
@@ -54,7 +58,9 @@ def _parse(argv: list[str]):
     if "-h" in rest or "--help" in rest:
         print(pre.format_help())
     config = tyro.cli(
-        type(PRESETS[known.preset]), default=PRESETS[known.preset], args=rest,
+        type(PRESETS[known.preset]),
+        default=PRESETS[known.preset],
+        args=rest,
         prog="python -m experiments.train",
     )
     if known.seeds < 1:
@@ -93,8 +99,10 @@ def _reward_curve(csv_path: Path, png_path: Path) -> None:
         return
     seeds = sorted({int(r["seed"]) for r in rows})
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for ax, key, label in ((axes[0], "return", "mean episode team return"),
-                           (axes[1], "success", "training success rate")):
+    for ax, key, label in (
+        (axes[0], "return", "mean episode team return"),
+        (axes[1], "success", "training success rate"),
+    ):
         curves = []
         for s in seeds:
             rs = [r for r in rows if int(r["seed"]) == s]
@@ -152,7 +160,7 @@ def run(
     ndev = jax.device_count()
     sharding = None
     if ndev > 1 and seeds % ndev == 0:
-        mesh = jax.make_mesh((ndev,), ("seed",))
+        mesh = jax.make_mesh((ndev,), ("seed",), axis_types=(jax.sharding.AxisType.Auto,))
         sharding = NamedSharding(mesh, P("seed"))
 
     def place(x):
@@ -165,8 +173,11 @@ def run(
     hp = jax.tree.map(
         lambda v: place(np.full((seeds,), v, np.asarray(v).dtype)), config.default_hparams()
     )
-    vjit = (lambda f: jax.jit(jax.vmap(f))) if sharding is None else (
-        lambda f: jax.jit(jax.vmap(f), out_shardings=sharding))
+    vjit = (
+        (lambda f: jax.jit(jax.vmap(f)))
+        if sharding is None
+        else (lambda f: jax.jit(jax.vmap(f), out_shardings=sharding))
+    )
     init_fn, warm_fn = vjit(trainer.init), vjit(trainer.warmup)
     chunk_fn, eval_fn = vjit(trainer.chunk), vjit(trainer.evaluate)
 
@@ -203,8 +214,13 @@ def run(
 
     total = config.num_chunks
     stop = total if max_chunks is None else min(total, start_chunk + max_chunks)
-    bar = tqdm(total=total, initial=start_chunk, disable=not (progress and lead), unit="chunk",
-               dynamic_ncols=True)
+    bar = tqdm(
+        total=total,
+        initial=start_chunk,
+        disable=not (progress and lead),
+        unit="chunk",
+        dynamic_ncols=True,
+    )
     last_eval: dict[str, np.ndarray] | None = None
     for c in range(start_chunk, stop):
         t0 = time.perf_counter()
@@ -223,8 +239,12 @@ def run(
         if lead:
             _write_csv(csv_path, _scalar_rows(m, c, steps_per_s, config.num_robots))
         bar.update(1)
-        bar.set_postfix(steps_s=f"{steps_per_s:,.0f}", ret=f"{m['return'].mean():.2f}",
-                        succ=f"{m['success'].mean():.2f}", coll=f"{m['collision_episodes'].mean():.2f}")
+        bar.set_postfix(
+            steps_s=f"{steps_per_s:,.0f}",
+            ret=f"{m['return'].mean():.2f}",
+            succ=f"{m['success'].mean():.2f}",
+            coll=f"{m['collision_episodes'].mean():.2f}",
+        )
         done = c + 1
         if done % config.eval_every_chunks == 0 or done == total or done == stop:
             last_eval = _to_host(eval_fn(state))
@@ -290,12 +310,20 @@ def main(argv: list[str] | None = None) -> RunResult:
             num_processes=known.num_processes,
             process_id=known.process_id,
         )
-    res = run(config, known.seeds, known.out, known.resume, known.max_chunks,
-              progress=not known.no_progress)
+    res = run(
+        config,
+        known.seeds,
+        known.out,
+        known.resume,
+        known.max_chunks,
+        progress=not known.no_progress,
+    )
     s = res.eval["summary"]
-    print(f"eval on {config.eval_episodes} held-out scenes, {known.seeds} seed(s): "
-          f"success {s['success']['mean']:.3f} +- {s['success']['std']:.3f}, "
-          f"collision episodes {s['collision_episode']['mean']:.3f}; wrote {res.out}")
+    print(
+        f"eval on {config.eval_episodes} held-out scenes, {known.seeds} seed(s): "
+        f"success {s['success']['mean']:.3f} +- {s['success']['std']:.3f}, "
+        f"collision episodes {s['collision_episode']['mean']:.3f}; wrote {res.out}"
+    )
     return res
 
 

@@ -83,28 +83,43 @@ class Checkpointer:
         ``meta["config"]`` and ``meta["num_seeds"]`` must match the stored ones.
         """
         steps = [step] if step is not None else sorted(self.steps(), reverse=True)
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, abstract_state)
+        local = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+        abstract = jax.tree.map(
+            lambda a: jax.ShapeDtypeStruct(
+                a.shape, a.dtype, sharding=getattr(a, "sharding", None) or local
+            ),
+            abstract_state,
+        )
         for s in steps:
             try:
                 saved = self.read_meta(s)
             except Exception as err:  # unreadable: fall back to an older checkpoint
-                warnings.warn(f"checkpoint {s} in {self.directory} is unreadable ({err!r}); "
-                              "falling back to the previous one", stacklevel=2)
+                warnings.warn(
+                    f"checkpoint {s} in {self.directory} is unreadable ({err!r}); "
+                    "falling back to the previous one",
+                    stacklevel=2,
+                )
                 continue
             diff = config_mismatch(saved.get("config", {}), meta["config"])
             if saved.get("num_seeds") != meta["num_seeds"]:
-                diff.append(f"num_seeds (checkpoint: {saved.get('num_seeds')}, "
-                            f"now: {meta['num_seeds']})")
+                diff.append(
+                    f"num_seeds (checkpoint: {saved.get('num_seeds')}, now: {meta['num_seeds']})"
+                )
             if diff:
-                raise ValueError(f"checkpoint {s} in {self.directory} was written by another "
-                                 f"config; mismatched fields: {'; '.join(diff)}")
+                raise ValueError(
+                    f"checkpoint {s} in {self.directory} was written by another "
+                    f"config; mismatched fields: {'; '.join(diff)}"
+                )
             try:
                 restored = self.manager.restore(
                     s, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
                 )
             except Exception as err:
-                warnings.warn(f"checkpoint {s} in {self.directory} is corrupt ({err!r}); "
-                              "falling back to the previous one", stacklevel=2)
+                warnings.warn(
+                    f"checkpoint {s} in {self.directory} is corrupt ({err!r}); "
+                    "falling back to the previous one",
+                    stacklevel=2,
+                )
                 continue
             return s, restored["state"]
         return None

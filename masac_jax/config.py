@@ -229,22 +229,30 @@ def config_from_dict(d: dict[str, Any]) -> TrainConfig:
 PRESETS: dict[str, TrainConfig] = {
     # What learns the 3-robot task fastest on a 2-core laptop CPU (see the README's recipe).
     "cpu": TrainConfig(
-        env=EnvParams(observe_neighbor_velocity=True),
+        env=EnvParams(
+            observe_neighbor_velocity=True,
+            progress_scale=5.0,
+            margin_penalty=-0.1,
+            margin_slope=0.5,
+            collision_penalty=-1.0,
+        ),
         num_envs=16,
         total_env_steps=600_000,
         warmup_env_steps=10_000,
         steps_per_iter=1,
-        updates_per_iter=1,
-        iters_per_chunk=1000,
+        updates_per_iter=4,
+        iters_per_chunk=250,
         buffer_size=200_000,
-        batch_size=256,
-        actor_hidden=(256, 256),
+        batch_size=128,
+        actor_hidden=(128, 128),
         critic_hidden=(256, 256),
+        critic_mode="ego",
+        share_actor_params=True,
         alpha_init=0.01,
         lr_actor=3e-4,
         lr_critic=1e-3,
         gamma=0.95,
-        eval_every_chunks=5,
+        eval_every_chunks=8,
     ),
     # Table II of the paper, exactly; the paper's reward.
     "paper": TrainConfig(

@@ -47,14 +47,21 @@ class PlanResult:
         return self.trajectory.evaluate(jnp.asarray(t), derivative)
 
 
-def hold_at_goal(pos: jax.Array, reached: jax.Array, goal: jax.Array) -> jax.Array:
-    """Waypoints ``[N, T+1, 2]``: each robot's positions until it first reaches its goal, then the
-    goal itself (so the trajectory ends at rest on the goal instead of hovering around it)."""
+def hold_at_goal(
+    pos: jax.Array, reached: jax.Array, goal: jax.Array, settle_steps: int = 5
+) -> jax.Array:
+    """Waypoints ``[N, T+1, 2]``: each robot's positions until it first reaches its goal, then a
+    straight glide onto the goal over ``settle_steps`` steps, then the goal itself, so the
+    trajectory ends at rest on the goal instead of hovering around it (our choice: the paper does
+    not say how a robot that has arrived is handled)."""
     t = reached.shape[0]
     ever = reached.any(axis=0)
     first = jnp.where(ever, jnp.argmax(reached, axis=0) + 1, t + 1)  # [N] waypoint index
-    idx = jnp.arange(t + 1)[:, None]
-    held = jnp.where((idx >= first[None])[..., None], goal[None], pos)  # [T+1, N, 2]
+    idx = jnp.arange(t + 1)[:, None]  # [T+1, 1]
+    at_reach = pos[jnp.minimum(first, t), jnp.arange(pos.shape[1])]  # [N, 2]
+    w = jnp.clip(1.0 - (idx - first[None]) / settle_steps, 0.0, 1.0)[..., None]  # [T+1, N, 1]
+    glide = goal[None] + w * (at_reach - goal)[None]
+    held = jnp.where((idx >= first[None])[..., None], glide, pos)  # [T+1, N, 2]
     return jnp.swapaxes(held, 0, 1)
 
 

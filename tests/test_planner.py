@@ -93,9 +93,9 @@ def test_decentralized_execution(policy):
 def test_hold_at_goal():
     pos = jnp.array([[[0.0, 0.0]], [[0.5, 0.0]], [[0.95, 0.0]], [[1.05, 0.0]]])  # [T+1, N, 2]
     reached = jnp.array([[False], [True], [False]])
-    wp = hold_at_goal(pos, reached, jnp.array([[1.0, 0.0]]))
+    wp = hold_at_goal(pos, reached, jnp.array([[1.0, 0.0]]), settle_steps=2)
     assert wp.shape == (1, 4, 2)
-    assert np.allclose(wp[0, :, 0], [0.0, 0.5, 1.0, 1.0])
+    assert np.allclose(wp[0, :, 0], [0.0, 0.5, 0.75, 1.0])  # reached at step 1, glides in 2
 
 
 def test_orca_frontend_runs():
