@@ -75,6 +75,9 @@ class EnvParams:
     """Eq. (13), case 3 slope on ``d`` = closest centre distance minus ``safe_distance``."""
     progress_scale: float = 1.0
     """Eq. (13), case 4: ``progress_scale * (d_goal(t-1) - d_goal(t))``."""
+    goal_first: bool = struct.field(pytree_node=False, default=True)
+    """Eq. (13)'s case order: the goal reward wins over the collision penalty (paper). ``False``
+    puts the collision case first, so a robot parked on its goal still pays for being hit."""
     terminate_on_success: bool = struct.field(pytree_node=False, default=False)
     """End the episode (a true terminal) once every robot is within ``goal_radius`` at once.
 
@@ -342,7 +345,8 @@ class MultiRobotEnv:
     def _reward(
         self, old: EnvState, new: EnvState, params: EnvParams
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
-        """Eq. (13) per robot on the new state, cases in the paper's order."""
+        """Eq. (13) per robot on the new state, cases in the paper's order (collision first when
+        ``goal_first`` is False)."""
         d_goal = jnp.linalg.norm(new.pos - new.goal, axis=-1)
         d_goal_old = jnp.linalg.norm(old.pos - old.goal, axis=-1)
         reached = d_goal < params.goal_radius
@@ -350,19 +354,19 @@ class MultiRobotEnv:
         margin = dist.min(axis=1) - params.safe_distance  # [N], +inf for N = 1
         collide = margin < 0
         near = (margin >= 0) & (margin < params.r_th)
-        reward = jnp.where(
-            reached,
-            params.goal_reward,
-            jnp.where(
-                collide,
-                params.collision_penalty,
-                jnp.where(
-                    near,
-                    params.margin_penalty + params.margin_slope * jnp.where(near, margin, 0.0),
-                    params.progress_scale * (d_goal_old - d_goal),
-                ),
-            ),
+        shaped = jnp.where(
+            near,
+            params.margin_penalty + params.margin_slope * jnp.where(near, margin, 0.0),
+            params.progress_scale * (d_goal_old - d_goal),
         )
+        if params.goal_first:
+            reward = jnp.where(
+                reached, params.goal_reward, jnp.where(collide, params.collision_penalty, shaped)
+            )
+        else:
+            reward = jnp.where(
+                collide, params.collision_penalty, jnp.where(reached, params.goal_reward, shaped)
+            )
         pair_collide = jnp.triu(dist < params.safe_distance, k=1)
         info = {
             "reached": reached,  # [N] within goal_radius now

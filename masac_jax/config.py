@@ -232,9 +232,10 @@ PRESETS: dict[str, TrainConfig] = {
         env=EnvParams(
             observe_neighbor_velocity=True,
             progress_scale=5.0,
-            margin_penalty=-0.1,
-            margin_slope=0.5,
-            collision_penalty=-1.0,
+            margin_penalty=-0.2,
+            margin_slope=1.0,
+            collision_penalty=-2.0,
+            goal_first=False,
         ),
         num_envs=16,
         total_env_steps=600_000,

@@ -554,6 +554,23 @@ def test_reward_cases_one_by_one():
     np.testing.assert_allclose(r, [-0.35, -0.35], atol=1e-6)
 
 
+def test_collision_first_case_order():
+    """With goal_first=False a robot on its goal that is hit pays the collision penalty."""
+    p = EnvParams(
+        num_robots=2,
+        goal_first=False,
+        collision_penalty=-2.0,
+        margin_penalty=-0.2,
+        margin_slope=1.0,
+    )
+    state = make_state([[0, 0], [0.25, 0]], [[0.05, 0], [0.9, 0.9]])
+    r = np.asarray(J_STEP_ENV(KEY, state, jnp.zeros((2, 2)), p)[2])
+    np.testing.assert_allclose(r, [-2.0, -2.0], atol=1e-6)
+    state = make_state([[0, 0], [0.38, 0]], [[0.05, 0], [0.9, 0.9]])  # on goal, in the margin
+    r = np.asarray(J_STEP_ENV(KEY, state, jnp.zeros((2, 2)), p)[2])
+    np.testing.assert_allclose(r, [1.0, -0.2 + 0.08], atol=1e-6)
+
+
 # ------------------------------------------------------------------ observation, global state
 OBS_CONFIGS = [
     EnvParams(),
