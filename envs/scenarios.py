@@ -3,8 +3,8 @@
 ``random`` is the paper's training and 100-scenario evaluation distribution; ``crossing`` is its
 3-robot fully interactive scene (Fig. 6); ``one_sided`` and ``bilateral`` are the 6- and 12-robot
 generalization scenes (Fig. 7); ``circle_swap`` is the classical antipodal swap. The paper gives no
-coordinates for its fixed scenes; the ones here are chosen so that straight-line paths cross, and are
-documented on each function. Every function accepts a key (ignored unless the scene is random or
+coordinates for its fixed scenes; the ones here are chosen so that straight-line paths cross,
+and are documented on each function. Every function accepts a key (ignored unless the scene is random or
 jittered) so the set is uniform.
 """
 
@@ -134,7 +134,7 @@ def bilateral(
 def circle_swap(
     key: jax.Array | None = None, num_robots: int = 4, radius: float = 0.8, jitter: float = 0.0
 ) -> tuple[jax.Array, jax.Array]:
-    """Robots evenly spaced on a circle swap to the antipodal point (exactly symmetric at 0 jitter)."""
+    """Robots evenly spaced on a circle swap to the antipodal point (symmetric at 0 jitter)."""
     ang = 2 * jnp.pi * jnp.arange(num_robots) / num_robots
     starts = radius * jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=1)
     goals = -starts

@@ -119,7 +119,7 @@ def _concrete(x: Any) -> bool:
 
 
 def validate_params(params: EnvParams) -> None:
-    """Raises ``ValueError`` naming the field for an out-of-range parameter (concrete fields only)."""
+    """Raises ``ValueError`` naming the field of an out-of-range parameter (concrete ones only)."""
     if not isinstance(params, EnvParams):
         raise TypeError(f"params must be an envs.EnvParams, got {type(params).__name__}")
 
@@ -267,7 +267,7 @@ class MultiRobotEnv:
     def step_env(
         self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams
     ) -> tuple[jax.Array, EnvState, jax.Array, jax.Array, jax.Array, dict[str, jax.Array]]:
-        """One transition without auto-reset: ``obs, state, reward, terminated, truncated, info``."""
+        """One transition, no auto-reset: ``obs, state, reward, terminated, truncated, info``."""
         del key  # the world is deterministic given the action
         n = params.num_robots
         action = jnp.asarray(action, jnp.float32)
@@ -312,7 +312,7 @@ class MultiRobotEnv:
     def reset_batch(
         self, key: jax.Array, params: EnvParams, num_envs: int
     ) -> tuple[jax.Array, EnvState]:
-        """``num_envs`` independent ``reset``s: obs ``[B, N, obs_dim]``, state leaves ``[B, ...]``."""
+        """``num_envs`` independent resets: obs ``[B, N, obs_dim]``, state leaves ``[B, ...]``."""
         return jax.vmap(self.reset, (0, None))(jax.random.split(key, num_envs), params)
 
     def step_batch(

@@ -21,7 +21,6 @@ import platform
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from masac_jax.buffer import buffer_add, buffer_sample

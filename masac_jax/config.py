@@ -45,7 +45,7 @@ class HParams:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Everything that defines a training program. Every field is a CLI flag of experiments.train."""
+    """Everything that defines a training program; every field is a flag of experiments.train."""
 
     env: EnvParams = field(default_factory=EnvParams)
     """The world (team size, reward weights, observation options)."""
@@ -60,7 +60,7 @@ class TrainConfig:
     updates_per_iter: int = 1
     """Gradient updates per burst (paper: 50 steps, then 50 updates = "update frequency 50")."""
     iters_per_chunk: int = 500
-    """Iterations fused into one jitted ``lax.scan``; logging/eval/checkpoints run between chunks."""
+    """Iterations fused into one jitted ``lax.scan``; logs, evals, checkpoints run in between."""
     buffer_size: int = 200_000
     """Replay capacity in transitions (rounded up to a multiple of ``num_envs``)."""
     batch_size: int = 256

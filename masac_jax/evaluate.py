@@ -54,8 +54,15 @@ def rollout(
         ka, ks = jax.random.split(k)
         action = controller(ka, obs, state)
         obs, new, reward, _, _, info = env.step_env(ks, state, action, params)
-        out = (new.pos, new.vel, action, reward, info["reached"], info["collision_pairs"],
-               info["min_distance"])
+        out = (
+            new.pos,
+            new.vel,
+            action,
+            reward,
+            info["reached"],
+            info["collision_pairs"],
+            info["min_distance"],
+        )
         return (obs, new), out
 
     _, (pos, vel, act, rew, reached, pairs, mind) = jax.lax.scan(
@@ -111,7 +118,9 @@ def eval_scenes(
             lambda k: fn(k, params.num_robots, params.arena_half_size, params.safe_distance)
         )(keys)
     starts, goals = fn()
-    return jnp.broadcast_to(starts, (num,) + starts.shape), jnp.broadcast_to(goals, (num,) + goals.shape)
+    return jnp.broadcast_to(starts, (num,) + starts.shape), jnp.broadcast_to(
+        goals, (num,) + goals.shape
+    )
 
 
 def evaluate(

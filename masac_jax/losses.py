@@ -4,8 +4,9 @@
 own temperature in the entropy bonus (Eq. (6)-(7) read with Algorithm 1's per-robot critics
 ``theta_i``); ``"ego"`` is the same per-robot Q with one network shared by all robots, each
 evaluating it on the joint input reordered so that it comes first; ``"team"`` trains one Q of the
-summed reward with the summed entropy bonus (the text's "total Q values" reading). In the actor loss, robot i's fresh reparameterized action replaces only
-its own entry of the stored joint action (Eq. (9)).
+summed reward with the summed entropy bonus (the text's "total Q values" reading). In the actor
+loss, robot i's fresh reparameterized action replaces only its own entry of the stored joint
+action (Eq. (9)).
 """
 
 from __future__ import annotations

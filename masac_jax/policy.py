@@ -22,8 +22,13 @@ __all__ = ["Policy", "PRETRAINED_DIR", "load_policy", "load_pretrained"]
 
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
 # EnvParams fields that change what a robot observes; a policy fixes them.
-OBS_FIELDS = ("num_neighbors", "index_slots", "observe_neighbor_velocity", "sensing_radius",
-              "safe_distance")
+OBS_FIELDS = (
+    "num_neighbors",
+    "index_slots",
+    "observe_neighbor_velocity",
+    "sensing_radius",
+    "safe_distance",
+)
 
 
 def _flatten(tree: Any, prefix: str = "") -> dict[str, np.ndarray]:
@@ -54,9 +59,15 @@ class Policy:
     otherwise. ``obs_params`` are the EnvParams observation fields the policy was trained with.
     """
 
-    def __init__(self, actor_params: Any, actor_hidden, obs_params: dict[str, Any],
-                 log_std_min: float = -5.0, log_std_max: float = 2.0,
-                 info: dict[str, Any] | None = None):
+    def __init__(
+        self,
+        actor_params: Any,
+        actor_hidden,
+        obs_params: dict[str, Any],
+        log_std_min: float = -5.0,
+        log_std_max: float = 2.0,
+        info: dict[str, Any] | None = None,
+    ):
         self.actor_params = jax.tree.map(jnp.asarray, actor_params)  # leaves [A, ...]
         self.actor_hidden = tuple(int(w) for w in actor_hidden)
         self.obs_params = dict(obs_params)
@@ -67,14 +78,15 @@ class Policy:
         self.info = dict(info or {})
 
     def env_params(self, num_robots: int, **overrides: Any) -> EnvParams:
-        """EnvParams for a team of ``num_robots`` that produce the observations this policy reads."""
+        """EnvParams for ``num_robots`` robots producing the observations this policy reads."""
         return EnvParams(num_robots=num_robots, **{**self.obs_params, **overrides})
 
     def _dist(self, obs: jax.Array):
         obs = jnp.asarray(obs, jnp.float32)
         if obs.ndim < 2 or obs.shape[-1] != self.obs_dim:
             raise ValueError(
-                f"obs must have shape [..., n_robots, obs_dim={self.obs_dim}], got {list(obs.shape)}"
+                f"obs must have shape [..., n_robots, obs_dim={self.obs_dim}], "
+                f"got {list(obs.shape)}"
             )
         n = obs.shape[-2]
         idx = jnp.arange(n) % self.num_actors
@@ -119,14 +131,26 @@ class Policy:
         meta = json.loads((directory / "policy.json").read_text())
         with np.load(directory / "actor_params.npz") as f:
             params = _unflatten({k: f[k] for k in f.files})
-        return cls(params, meta["actor_hidden"], meta["obs_params"], meta["log_std_min"],
-                   meta["log_std_max"], meta.get("info"))
+        return cls(
+            params,
+            meta["actor_hidden"],
+            meta["obs_params"],
+            meta["log_std_min"],
+            meta["log_std_max"],
+            meta.get("info"),
+        )
 
     @classmethod
     def from_config(cls, actor_params: Any, config: Any, info: dict | None = None) -> Policy:
         obs_params = {f: getattr(config.env, f) for f in OBS_FIELDS}
-        return cls(actor_params, config.actor_hidden, obs_params, config.log_std_min,
-                   config.log_std_max, info)
+        return cls(
+            actor_params,
+            config.actor_hidden,
+            obs_params,
+            config.log_std_min,
+            config.log_std_max,
+            info,
+        )
 
 
 def load_pretrained() -> Policy:
@@ -150,7 +174,9 @@ def load_policy(run_dir: str | Path, seed: int | None = None, step: int | None =
     ck = Checkpointer(run_dir / "checkpoints")
     if not ck.steps():
         ck.close()
-        raise FileNotFoundError(f"{run_dir} has no checkpoints (looked in {run_dir / 'checkpoints'})")
+        raise FileNotFoundError(
+            f"{run_dir} has no checkpoints (looked in {run_dir / 'checkpoints'})"
+        )
     config = config_from_dict(meta["config"])
     seeds = int(meta["num_seeds"])
     if seed is None:
@@ -170,4 +196,3 @@ def load_policy(run_dir: str | Path, seed: int | None = None, step: int | None =
     actor = jax.tree.map(lambda x: x[seed], trainer.algorithm.actor_params(state.algo))
     info = {"run_dir": str(run_dir), "seed": seed, "chunk": s}
     return Policy.from_config(actor, config, info)
-

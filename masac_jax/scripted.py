@@ -18,9 +18,10 @@ __all__ = ["ScriptedPolicy"]
 class ScriptedPolicy:
     """``act(obs, key=None)``: ``[..., n_robots, obs_dim]`` -> ``[..., n_robots, 2]`` in [-1, 1].
 
-    Velocity tracking (the world's velocity update inverted) of ``cruise_speed`` towards the goal (slowing inside ``slow_radius``), plus a
-    repulsive velocity away from every visible neighbour closer than ``repulse_radius``, with a
-    sideways component (each robot turns right) so that head-on pairs do not deadlock.
+    Velocity tracking (the world's velocity update inverted) of ``cruise_speed`` towards the goal
+    (slowing inside ``slow_radius``), plus a repulsive velocity away from every visible neighbour
+    closer than ``repulse_radius``, with a sideways component (each robot turns right) so that
+    head-on pairs do not deadlock.
     """
 
     def __init__(

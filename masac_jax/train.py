@@ -1,4 +1,4 @@
-"""The fused training program: ``make_train(config) -> Trainer`` with a pure ``train(key, hparams)``.
+"""The fused training program: ``make_train(config)`` -> a pure ``train(key, hparams)``.
 
 One *iteration* steps all ``num_envs`` worlds ``steps_per_iter`` times (behaviour actions,
 auto-reset, buffer writes) and then takes ``updates_per_iter`` gradient steps; a *chunk* is a
@@ -181,8 +181,6 @@ def make_train(
 
     def evaluate_state(ts: TrainState) -> dict[str, jax.Array]:
         actor = algo.actor_params(ts.algo)
-        return evaluate(
-            lambda k, obs, s: algo.deterministic(actor, obs), p, config.eval_episodes
-        )
+        return evaluate(lambda k, obs, s: algo.deterministic(actor, obs), p, config.eval_episodes)
 
     return Trainer(config, algo, init, warmup, chunk, train, evaluate_state)

@@ -87,7 +87,7 @@ def test_buffer_ring_and_sampling():
     )
     buf = buffer_init(example, 6)
     for i in range(4):  # 4 writes of 2 -> wraps once
-        batch = jax.tree.map(lambda x: jnp.full((2,) + x.shape, i, x.dtype), example)
+        batch = jax.tree.map(lambda x, i=i: jnp.full((2,) + x.shape, i, x.dtype), example)
         buf = buffer_add(buf, batch)
     assert int(buf.size) == 6 and int(buf.ptr) == 2
     assert buf.data.reward[:, 0].tolist() == [3, 3, 1, 1, 2, 2]
@@ -248,3 +248,29 @@ def test_ego_critic_is_robot_permutation_equivariant():
         assert np.allclose(
             net.q_of(st.critic_params, b.gstate, b.obs, b.action, i), q[..., i], atol=1e-6
         )
+
+
+@pytest.mark.slow
+def test_learns_single_robot_navigation():
+    """End to end: one robot learns to reach random goals (measured ~100% after 12k updates)."""
+    cfg = dataclasses.replace(
+        PRESETS["cpu"],
+        env=EnvParams(num_robots=1),
+        actor_hidden=(64, 64),
+        critic_hidden=(64, 64),
+        num_envs=16,
+        updates_per_iter=4,
+        iters_per_chunk=250,
+        total_env_steps=10_000 + 16 * 250 * 12,
+        eval_episodes=100,
+    )
+    tr = make_train(cfg)
+    hp = cfg.default_hparams()
+    ts = jax.jit(tr.warmup)(jax.jit(tr.init)(jax.random.PRNGKey(0), hp), hp)
+    before = float(jax.jit(tr.evaluate)(ts)["success"])
+    chunk = jax.jit(tr.chunk)
+    for _ in range(cfg.num_chunks):
+        ts, m = chunk(ts, hp)
+    after = jax.jit(tr.evaluate)(ts)
+    assert before < 0.3
+    assert float(after["success"]) >= 0.9, after

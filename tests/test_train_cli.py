@@ -19,16 +19,44 @@ from masac_jax.policy import load_policy
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_ARGS = [
-    "--num-envs", "4", "--total-env-steps", "224", "--warmup-env-steps", "64",
-    "--iters-per-chunk", "10", "--buffer-size", "512", "--batch-size", "32",
-    "--actor-hidden", "16", "--critic-hidden", "16", "16", "--eval-episodes", "4",
-    "--eval-every-chunks", "1",
+    "--num-envs",
+    "4",
+    "--total-env-steps",
+    "224",
+    "--warmup-env-steps",
+    "64",
+    "--iters-per-chunk",
+    "10",
+    "--buffer-size",
+    "512",
+    "--batch-size",
+    "32",
+    "--actor-hidden",
+    "16",
+    "--critic-hidden",
+    "16",
+    "16",
+    "--eval-episodes",
+    "4",
+    "--eval-every-chunks",
+    "1",
 ]  # 4 chunks of 10 iterations
 
 
 def _cli(out: Path, *extra: str, seeds: int = 2):
-    return train_cli.main(["--preset", "cpu", "--seeds", str(seeds), "--out", str(out),
-                           "--no-progress", *TINY_ARGS, *extra])
+    return train_cli.main(
+        [
+            "--preset",
+            "cpu",
+            "--seeds",
+            str(seeds),
+            "--out",
+            str(out),
+            "--no-progress",
+            *TINY_ARGS,
+            *extra,
+        ]
+    )
 
 
 def _actors(out: Path, seeds: int):
@@ -53,8 +81,19 @@ def test_outputs_written(straight_run):
     ev = json.loads((out / "eval.json").read_text())
     assert len(ev["per_seed"]["success"]) == 2 and ev["finite"]
     header = (out / "metrics.csv").read_text().splitlines()[0].split(",")
-    for col in ("env_steps", "updates", "return", "success", "collision_episodes", "alpha_0",
-                "alpha_2", "critic_loss", "actor_loss", "steps_per_s", "seed"):
+    for col in (
+        "env_steps",
+        "updates",
+        "return",
+        "success",
+        "collision_episodes",
+        "alpha_0",
+        "alpha_2",
+        "critic_loss",
+        "actor_loss",
+        "steps_per_s",
+        "seed",
+    ):
         assert col in header, col
     assert len((out / "metrics.csv").read_text().splitlines()) == 1 + 4 * 2
     assert (out / "reward_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -64,7 +103,10 @@ def test_killed_and_resumed_equals_uninterrupted(straight_run, tmp_path):
     out, _ = straight_run
     part = tmp_path / "part"
     _cli(part, "--max-chunks", "2")  # "killed" after 2 of 4 chunks
-    assert sorted(int(p.name) for p in (part / "checkpoints").iterdir() if p.name.isdigit()) == [1, 2]
+    assert sorted(int(p.name) for p in (part / "checkpoints").iterdir() if p.name.isdigit()) == [
+        1,
+        2,
+    ]
     _cli(part, "--resume")
     for a, b in zip(_actors(out, 2), _actors(part, 2), strict=True):
         assert _same(a, b)
@@ -143,11 +185,28 @@ def test_sharded_over_four_devices_equals_single_device(tmp_path):
     one = tmp_path / "one"
     _cli(one, seeds=4)
     four = tmp_path / "four"
-    cmd = [sys.executable, "-m", "experiments.train", "--preset", "cpu", "--seeds", "4", "--out",
-           str(four), "--no-progress", *TINY_ARGS]
+    cmd = [
+        sys.executable,
+        "-m",
+        "experiments.train",
+        "--preset",
+        "cpu",
+        "--seeds",
+        "4",
+        "--out",
+        str(four),
+        "--no-progress",
+        *TINY_ARGS,
+    ]
     probe = "import jax; print(jax.device_count())"
-    got = subprocess.run([sys.executable, "-c", probe], env=_subprocess_env(4), cwd=ROOT,
-                         capture_output=True, text=True, check=True)
+    got = subprocess.run(
+        [sys.executable, "-c", probe],
+        env=_subprocess_env(4),
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert got.stdout.strip() == "4"
     subprocess.run(cmd, env=_subprocess_env(4), cwd=ROOT, check=True, capture_output=True)
     for a, b in zip(_actors(one, 4), _actors(four, 4), strict=True):
@@ -167,10 +226,29 @@ def test_two_processes_equal_one(tmp_path):
     port = _free_port()
     procs = [
         subprocess.Popen(
-            [sys.executable, "-m", "experiments.train", "--preset", "cpu", "--seeds", "2",
-             "--out", str(multi), "--no-progress", "--coordinator", f"127.0.0.1:{port}",
-             "--num-processes", "2", "--process-id", str(i), *TINY_ARGS],
-            env=_subprocess_env(1), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+            [
+                sys.executable,
+                "-m",
+                "experiments.train",
+                "--preset",
+                "cpu",
+                "--seeds",
+                "2",
+                "--out",
+                str(multi),
+                "--no-progress",
+                "--coordinator",
+                f"127.0.0.1:{port}",
+                "--num-processes",
+                "2",
+                "--process-id",
+                str(i),
+                *TINY_ARGS,
+            ],
+            env=_subprocess_env(1),
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
             text=True,
         )
         for i in range(2)
