@@ -248,7 +248,8 @@ def run(
         done = c + 1
         if done % config.eval_every_chunks == 0 or done == total or done == stop:
             last_eval = _to_host(eval_fn(state))
-            ckpt.save(done, state, meta, {"eval_success": float(last_eval["success"].mean())})
+            safe = last_eval["success"].mean() - last_eval["collision_episode"].mean()
+            ckpt.save(done, state, meta, {"eval_score": float(safe)})
             if lead:
                 ev_rows = _scalar_rows(last_eval, c, steps_per_s, config.num_robots)
                 for r in ev_rows:
@@ -281,7 +282,7 @@ def _write_csv(path: Path, rows: list[dict[str, Any]], mode: str = "a") -> None:
 
 def _eval_summary(ev: dict[str, np.ndarray], config, chunks: int) -> dict[str, Any]:
     per_seed = {k: np.asarray(v).tolist() for k, v in ev.items()}
-    best = int(np.argmax(np.asarray(ev["success"]) - 1e-3 * np.asarray(ev["collision_episode"])))
+    best = int(np.argmax(np.asarray(ev["success"]) - np.asarray(ev["collision_episode"])))
     summary = {k: {"mean": float(np.mean(v)), "std": float(np.std(v))} for k, v in ev.items()}
     return {
         "episodes_per_seed": config.eval_episodes,

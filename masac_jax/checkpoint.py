@@ -1,7 +1,7 @@
 """Orbax checkpoints of the whole (multi-seed) training state, with safe resume.
 
-Keeps the latest ``keep_latest`` checkpoints and the best one by evaluation success
-(``AnyPreservationPolicy([LatestN, BestN])``). Saves are synchronous, so a checkpoint that
+Keeps the latest ``keep_latest`` checkpoints and the best one by evaluation score, the success
+rate minus the share of episodes with a collision (``AnyPreservationPolicy([LatestN, BestN])``). Saves are synchronous, so a checkpoint that
 ``save`` returned from is on disk. Restoring checks the stored config against the running one
 (a mismatch raises ``ValueError`` naming the fields) and, if the newest checkpoint cannot be read,
 warns and falls back to the previous one.
@@ -45,7 +45,7 @@ class Checkpointer:
             [
                 ocp.checkpoint_managers.LatestN(n=keep_latest),
                 ocp.checkpoint_managers.BestN(
-                    get_metric_fn=lambda m: m["eval_success"],
+                    get_metric_fn=lambda m: m["eval_score"],
                     n=1,
                     keep_checkpoints_without_metrics=False,
                 ),

@@ -1,0 +1,39 @@
+"""Back-end of the hybrid planner (Section III): minimal snap with safety-zone corridors.
+
+``qp.smooth(waypoints, dt, method=...)`` turns front-end waypoints ``[..., n_waypoints, 2]`` into
+piecewise-polynomial ``Trajectory`` objects (jit/vmap/grad-compatible pytrees). Methods:
+``polyline``, ``cubic_spline``, ``min_snap`` (closed form) and ``min_snap_corridor`` (the paper's
+QP, solved by a batched shared-factorization ADMM or by jaxopt's BoxOSQP). ``qp.metrics`` holds the
+Table V metrics and the continuous-time separation check.
+
+Equation numbers follow the project's issue (#4): (14)-(15) polynomials and derivatives,
+(16)-(17) snap cost and Hessian, (16)-(18) equality constraints, (19) safety-zone boxes, (20)-(21)
+the comfort and smoothness metrics. The arXiv LaTeX source numbers the same equations two higher.
+"""
+
+from qp.api import smooth
+from qp.metrics import (
+    cost_comfort,
+    cost_energy,
+    cost_smooth,
+    min_pairwise_distance,
+    path_length,
+    trajectory_metrics,
+)
+from qp.options import METHODS, SOLVERS, SmoothOptions
+from qp.trajectory import SolveStatus, Trajectory
+
+__all__ = [
+    "METHODS",
+    "SOLVERS",
+    "SmoothOptions",
+    "SolveStatus",
+    "Trajectory",
+    "cost_comfort",
+    "cost_energy",
+    "cost_smooth",
+    "min_pairwise_distance",
+    "path_length",
+    "smooth",
+    "trajectory_metrics",
+]
