@@ -65,7 +65,7 @@ def draw_trajectories(res, goals, h, path, title, boxes=False, half=(0.1, 0.1)):
     wp = np.asarray(res.waypoints)
     t = np.arange(0.0, wp.shape[1] * res.dt - 1e-9 + res.dt / 5, res.dt / 5)
     smooth = np.asarray(res.sample(jnp.asarray(t)))
-    fig, ax = plt.subplots(figsize=(6.2, 6.2))
+    fig, ax = plt.subplots(figsize=(6.2, 7.0))
     for i, c in enumerate(_colors(wp.shape[0])):
         ax.plot(wp[i, :, 0], wp[i, :, 1], "--", color=c, lw=1.0, alpha=0.8)
         ax.plot(smooth[i, :, 0], smooth[i, :, 1], "-", color=c, lw=2.0, label=f"robot {i}")
@@ -91,7 +91,7 @@ def draw_trajectories(res, goals, h, path, title, boxes=False, half=(0.1, 0.1)):
     ax.set(xlim=(-h, h), ylim=(-h, h), xlabel="x [m]", ylabel="y [m]", title=title)
     ax.set_aspect("equal")
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper left", fontsize=7, ncol=2, framealpha=0.85)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), fontsize=8, ncol=4)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
