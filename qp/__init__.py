@@ -6,9 +6,8 @@ piecewise-polynomial ``Trajectory`` objects (jit/vmap/grad-compatible pytrees). 
 QP, solved by a batched shared-factorization ADMM or by jaxopt's BoxOSQP). ``qp.metrics`` holds the
 Table V metrics and the continuous-time separation check.
 
-Equation numbers follow the project's issue (#4): (14)-(15) polynomials and derivatives,
-(16)-(17) snap cost and Hessian, (16)-(18) equality constraints, (19) safety-zone boxes, (20)-(21)
-the comfort and smoothness metrics. The arXiv LaTeX source numbers the same equations two higher.
+Equation numbers follow the numbering used throughout this project: (16)-(18) the snap cost and
+the equality constraints, (19) the safety-zone boxes, (20)-(21) the comfort and smoothness metrics.
 """
 
 from qp.api import smooth

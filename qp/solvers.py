@@ -99,33 +99,74 @@ def infeasible(
     return (norm > 1e-20) & (at <= eps) & (lhs < -eps)
 
 
-def _active_qr(g: jax.Array, idx: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """QR of ``G_A^T`` for the rows ``idx`` ``[B, k]`` (active first, then ``mask == 0`` padding).
+def _active_qr(
+    g: jax.Array, idx: jax.Array, mask: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """QR of ``G_A^T`` for the rows ``idx`` ``[B, k]`` (``mask == 0``: padding), in plain XLA ops.
 
-    Returns ``Q`` ``[B, nz, k]`` with the padding columns zeroed and ``R`` ``[B, k, k]`` with the
-    padding block set to the identity, so ``Q Q^T`` projects on the row space of ``G_A`` and
-    ``R^T Q^T = G_A``. QR (not the normal equations ``G_A G_A^T``) keeps float32 usable: the Gram
-    matrix of the active acceleration rows near a stop reaches a condition number of ~1e9.
+    Classical Gram-Schmidt with one re-orthogonalization (CGS2), column by column. Returns ``Q``
+    ``[B, nz, k]`` (padding and dependent columns zero), ``R`` ``[B, k, k]`` (their rows and columns
+    replaced by the identity) and the effective mask (``mask`` without rows that depend on earlier
+    ones), so ``Q Q^T`` projects on the row space of ``G_A`` and ``R^T Q^T = G_A`` on the kept rows.
+    QR, not the normal equations ``G_A G_A^T``, keeps float32 usable: the Gram matrix of the
+    active acceleration rows near a stop reaches a condition number of ~1e9. Not LAPACK: jaxlib's
+    batched LAPACK kernels (QR, triangular solve) deadlocked here on a 2-core CPU when two of them
+    ran concurrently at batch >= 128 (each blocks a pool thread waiting for its own batch tasks).
     """
-    ga_t = jnp.swapaxes(g[idx] * mask[..., None], -1, -2)  # [B, nz, k]
-    qm, r = jnp.linalg.qr(ga_t)
-    qm = qm * mask[:, None, :]
-    keep = mask[:, :, None] * mask[:, None, :]
-    r = r * keep + jax.vmap(jnp.diag)(1.0 - mask)
-    return qm, r
+    a = jnp.swapaxes(g[idx] * mask[..., None], -1, -2)  # [B, nz, k]
+    b, nz, k = a.shape
+    eye = jnp.eye(k, dtype=a.dtype)
+
+    def column(j, carry):
+        qm, r, keep = carry
+        v = jax.lax.dynamic_index_in_dim(a, j, axis=2, keepdims=False)  # [B, nz]
+        norm0 = jnp.linalg.norm(v, axis=-1)
+        coef = jnp.zeros((b, k), a.dtype)
+        for _ in range(2):  # Q's columns >= j are still zero
+            c = jnp.einsum("bnk,bn->bk", qm, v)
+            v = v - jnp.einsum("bnk,bk->bn", qm, c)
+            coef = coef + c
+        rjj = jnp.linalg.norm(v, axis=-1)
+        dep = rjj <= 1e-5 * norm0  # padding (norm0 = 0) or numerically dependent on earlier rows
+        qj = jnp.where(dep[:, None], 0.0, v / jnp.where(dep, 1.0, rjj)[:, None])
+        col = jnp.where(dep[:, None], eye[j], coef + rjj[:, None] * eye[j])  # R[:, :, j]
+        qm = jax.lax.dynamic_update_index_in_dim(qm, qj, j, axis=2)
+        r = jax.lax.dynamic_update_index_in_dim(r, col, j, axis=2)
+        keep = jax.lax.dynamic_update_index_in_dim(keep, (~dep).astype(a.dtype), j, axis=1)
+        return qm, r, keep
+
+    init = (jnp.zeros_like(a), jnp.zeros((b, k, k), a.dtype), jnp.zeros((b, k), a.dtype))
+    qm, r, keep = jax.lax.fori_loop(0, k, column, init)
+    return qm, r, keep * mask
+
+
+def _solve_upper(r: jax.Array, c: jax.Array, transpose: bool) -> jax.Array:
+    """``R x = c`` (back substitution) or ``R^T x = c`` (forward), ``R`` ``[B, k, k]`` upper
+    triangular, ``c`` ``[B, k]``; plain XLA ops (see ``_active_qr``)."""
+    k = r.shape[-1]
+
+    def step(i, x):
+        j = i if transpose else k - 1 - i
+        row = r[:, :, j] if transpose else r[:, j, :]  # unsolved entries of x are still zero
+        xj = (c[:, j] - jnp.sum(row * x, -1)) / r[:, j, j]
+        return x.at[:, j].set(xj)
+
+    return jax.lax.fori_loop(0, k, step, jnp.zeros_like(c))
 
 
 def active_set_solve(
     g: jax.Array, q: jax.Array, bnd: jax.Array, idx: jax.Array, mask: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
     """Solves ``min |x|^2/2 + q^T x  s.t.  G_A x = b_A``: returns ``x`` ``[B, nz]`` and the
-    multipliers ``nu`` ``[B, k]`` (``x + q + G_A^T nu = 0``). ``bnd`` ``[B, k]``."""
-    qm, r = _active_qr(g, idx, mask)
-    b = bnd * mask
-    t = jax.scipy.linalg.solve_triangular(r, b[..., None], trans="T", lower=False)[..., 0]
+    multipliers ``nu`` ``[B, k]`` (``x + q + G_A^T nu = 0``). ``bnd`` ``[B, k]``.
+
+    With ``G_A^T = Q R``: ``x = -(I - Q Q^T) q + Q R^-T b_A`` and ``nu = -R^-1 (Q^T q + R^-T b_A)``.
+    Rows that depend on earlier ones get ``nu = 0`` (callers check feasibility)."""
+    qm, r, keep = _active_qr(g, idx, mask)
+    t = _solve_upper(r, bnd * keep, transpose=True)
     qtq = jnp.einsum("bnk,bn->bk", qm, q)
     x = -q + jnp.einsum("bnk,bk->bn", qm, qtq + t)
-    nu = -jax.scipy.linalg.solve_triangular(r, (qtq + t)[..., None], lower=False)[..., 0] * mask
+    nu = -_solve_upper(r, qtq + t, transpose=False) * keep
     return x, nu
 
 
@@ -133,11 +174,11 @@ def active_set_vjp(
     g: jax.Array, idx: jax.Array, mask: jax.Array, ct: jax.Array
 ) -> tuple[jax.Array, jax.Array]:
     """Reverse mode of ``active_set_solve`` in ``(q, b_A)`` for the cotangent ``ct`` of ``x``:
-    ``x = -(I - Q Q^T) q + Q R^-T b_A``, so ``q_bar = -(I - Q Q^T) ct``, ``b_bar = R^-1 Q^T ct``."""
-    qm, r = _active_qr(g, idx, mask)
+    ``q_bar = -(I - Q Q^T) ct``, ``b_bar = R^-1 Q^T ct``."""
+    qm, r, keep = _active_qr(g, idx, mask)
     qtc = jnp.einsum("bnk,bn->bk", qm, ct)
     q_bar = -(ct - jnp.einsum("bnk,bk->bn", qm, qtc))
-    b_bar = jax.scipy.linalg.solve_triangular(r, qtc[..., None], lower=False)[..., 0] * mask
+    b_bar = _solve_upper(r, qtc, transpose=False) * keep
     return q_bar, b_bar
 
 

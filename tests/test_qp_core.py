@@ -305,3 +305,17 @@ def test_bad_derivative_and_traced_dt():
         tr.evaluate([0.0], derivative=6)
     with pytest.raises(ValueError, match="dt"):
         jax.jit(lambda d: qp.smooth(_path(n=5), d).coeffs)(0.1)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_large_batch_does_not_hang(team):
+    """Batch 256 (512 QPs): jaxlib's batched LAPACK kernels deadlocked here on 2 cores when two ran
+    concurrently; the polish and the gradient use plain XLA ops instead (qp.solvers._active_qr)."""
+    w = np.resize(team, (256,) + team.shape[1:])
+    tr = qp.smooth(w, DT)
+    assert bool(jnp.all(tr.status.converged))
+    g = jax.grad(lambda x: jnp.sum(qp.smooth(x, DT).evaluate(jnp.array([1.0, 2.0])) ** 2))(
+        jnp.asarray(w[:128])
+    )
+    assert bool(jnp.all(jnp.isfinite(g)))
