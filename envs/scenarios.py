@@ -69,10 +69,15 @@ def random(
     return starts, goals
 
 
-def _jitter(key: jax.Array | None, pts: jax.Array, jitter: float) -> jax.Array:
-    if jitter == 0.0 or key is None:
-        return pts
-    return pts + jax.random.uniform(key, pts.shape, minval=-jitter, maxval=jitter)
+def _jittered(
+    key: jax.Array | None, starts: jax.Array, goals: jax.Array, jitter: float
+) -> tuple[jax.Array, jax.Array]:
+    """Adds independent uniform noise in ``[-jitter, jitter]`` to starts and goals (if asked)."""
+    if key is None or not jitter:
+        return starts, goals
+    ks, kg = jax.random.split(key)
+    noise = lambda k, x: x + jax.random.uniform(k, x.shape, minval=-jitter, maxval=jitter)
+    return noise(ks, starts), noise(kg, goals)
 
 
 def crossing(key: jax.Array | None = None, jitter: float = 0.0) -> tuple[jax.Array, jax.Array]:
@@ -84,10 +89,7 @@ def crossing(key: jax.Array | None = None, jitter: float = 0.0) -> tuple[jax.Arr
     """
     starts = jnp.array([[-0.7, -0.5], [0.7, -0.5], [0.0, 0.75]])
     goals = jnp.array([[0.7, 0.5], [-0.7, 0.5], [0.0, -0.75]])
-    if key is not None and jitter:
-        k1, k2 = jax.random.split(key)
-        return _jitter(k1, starts, jitter), _jitter(k2, goals, jitter)
-    return starts, goals
+    return _jittered(key, starts, goals, jitter)
 
 
 def one_sided(
@@ -101,10 +103,7 @@ def one_sided(
     ys = (jnp.arange(num_robots) - (num_robots - 1) / 2) * 0.32
     starts = jnp.stack([jnp.full(num_robots, -0.8), ys], axis=1)
     goals = jnp.stack([jnp.full(num_robots, 0.8), ys[::-1]], axis=1)
-    if key is not None and jitter:
-        k1, k2 = jax.random.split(key)
-        return _jitter(k1, starts, jitter), _jitter(k2, goals, jitter)
-    return starts, goals
+    return _jittered(key, starts, goals, jitter)
 
 
 def bilateral(
@@ -125,10 +124,7 @@ def bilateral(
     right = left * jnp.array([-1.0, 1.0])
     starts = jnp.concatenate([left, right], axis=0)
     goals = starts * jnp.array([-1.0, 1.0])
-    if key is not None and jitter:
-        k1, k2 = jax.random.split(key)
-        return _jitter(k1, starts, jitter), _jitter(k2, goals, jitter)
-    return starts, goals
+    return _jittered(key, starts, goals, jitter)
 
 
 def circle_swap(
@@ -138,10 +134,7 @@ def circle_swap(
     ang = 2 * jnp.pi * jnp.arange(num_robots) / num_robots
     starts = radius * jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=1)
     goals = -starts
-    if key is not None and jitter:
-        k1, k2 = jax.random.split(key)
-        return _jitter(k1, starts, jitter), _jitter(k2, goals, jitter)
-    return starts, goals
+    return _jittered(key, starts, goals, jitter)
 
 
 SCENARIOS: dict[str, Callable[..., tuple[jax.Array, jax.Array]]] = {
