@@ -95,7 +95,8 @@ def test_hold_at_goal():
     reached = jnp.array([[False], [True], [False]])
     wp = hold_at_goal(pos, reached, jnp.array([[1.0, 0.0]]), settle_steps=2)
     assert wp.shape == (1, 4, 2)
-    assert np.allclose(wp[0, :, 0], [0.0, 0.5, 0.75, 1.0])  # reached at step 1, glides in 2
+    # reached after step 2 (waypoint 2, x = 0.95), then glides onto the goal over 2 steps
+    assert np.allclose(wp[0, :, 0], [0.0, 0.5, 0.95, 0.975])
 
 
 def test_orca_frontend_runs():
