@@ -59,10 +59,17 @@ from masac_jax.train import make_train
 
 # %% tags=["parameters"]
 alphas = [0.01, 0.05, 0.1, 0.2]  # initial temperature of every robot
-seeds = 3  # seeds per initial temperature
-total_env_steps = 150_000  # per run, counted as world-steps (the cpu preset learns by ~120k)
+seeds = 2  # seeds per initial temperature
+total_env_steps = 60_000  # per run, counted as world-steps
 preset = "cpu"  # the TrainConfig the runs derive from (masac_jax.config.PRESETS)
-config_overrides = {"iters_per_chunk": 250, "eval_episodes": 100}  # TrainConfig fields
+# TrainConfig fields; the committed outputs use smaller networks than the cpu preset so that the
+# 8 runs fit a few minutes of a 2-core CPU
+config_overrides = {
+    "iters_per_chunk": 250,
+    "eval_episodes": 100,
+    "actor_hidden": (64, 64),
+    "critic_hidden": (128, 128),
+}
 env_overrides = {}  # EnvParams fields of the training world (the preset's otherwise)
 base_seed = 0  # run s of every alpha trains with key PRNGKey(base_seed + s)
 out_dir = os.environ.get("MASAC_ABLATION_OUT", "")  # "": out/alpha_ablation in the repository
