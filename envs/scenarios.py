@@ -4,8 +4,8 @@
 3-robot fully interactive scene (Fig. 6); ``one_sided`` and ``bilateral`` are the 6- and 12-robot
 generalization scenes (Fig. 7); ``circle_swap`` is the classical antipodal swap. The paper gives no
 coordinates for its fixed scenes; the ones here are chosen so that straight-line paths cross,
-and are documented on each function. Every function accepts a key (ignored unless the scene is random or
-jittered) so the set is uniform.
+and are documented on each function. Every function accepts a key (ignored unless the scene is
+random or jittered) so the set is uniform.
 """
 
 from __future__ import annotations

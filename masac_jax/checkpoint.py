@@ -1,10 +1,10 @@
 """Orbax checkpoints of the whole (multi-seed) training state, with safe resume.
 
 Keeps the latest ``keep_latest`` checkpoints and the best one by evaluation score, the success
-rate minus the share of episodes with a collision (``AnyPreservationPolicy([LatestN, BestN])``). Saves are synchronous, so a checkpoint that
-``save`` returned from is on disk. Restoring checks the stored config against the running one
-(a mismatch raises ``ValueError`` naming the fields) and, if the newest checkpoint cannot be read,
-warns and falls back to the previous one.
+rate minus the share of episodes with a collision (``AnyPreservationPolicy([LatestN, BestN])``).
+Saves are synchronous, so a checkpoint that ``save`` returned from is on disk. Restoring checks
+the stored config against the running one (a mismatch raises ``ValueError`` naming the fields)
+and, if the newest checkpoint cannot be read, warns and falls back to the previous one.
 """
 
 from __future__ import annotations

@@ -108,7 +108,7 @@ class ActorCritic:
         return actor_params, critic_params
 
     def actor_dist(self, actor_params: dict, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """``obs [..., N, obs_dim]`` -> mean, log_std ``[..., N, 2]``; robot i runs actor i mod A."""
+        """``obs [..., N, obs_dim]`` -> mean, log_std ``[..., N, 2]`` (robot i: actor i mod A)."""
         n = obs.shape[-2]
         idx = jnp.arange(n) % self.num_actors
         per_robot = jax.tree.map(lambda p: p[idx], actor_params)  # [N, ...]
