@@ -183,6 +183,7 @@ def run(
 
     ckpt = Checkpointer(out / "checkpoints")
     csv_path = out / "metrics.csv"
+    logs = (csv_path, out / "eval.csv")
     start_chunk = 0
     state = None
     if resume:
@@ -196,19 +197,14 @@ def run(
             print(f"no checkpoint in {out / 'checkpoints'}; starting fresh", file=sys.stderr)
         else:
             start_chunk, state = restored
-            if lead and csv_path.exists():  # drop rows logged after the restored checkpoint
-                with open(csv_path) as f:
-                    rows = [r for r in csv.DictReader(f) if int(r["chunk"]) < start_chunk]
-                _write_csv(csv_path, rows, mode="w")
-            if lead and (out / "eval.csv").exists():
-                with open(out / "eval.csv") as f:
-                    rows = [r for r in csv.DictReader(f) if int(r["chunk"]) < start_chunk]
-                _write_csv(out / "eval.csv", rows, mode="w")
+            if lead:  # drop rows logged after the restored checkpoint
+                for log in logs:
+                    _truncate_log(log, start_chunk)
     if state is None:
         state = warm_fn(init_fn(keys, hp), hp)
         if lead:
-            csv_path.unlink(missing_ok=True)
-            (out / "eval.csv").unlink(missing_ok=True)
+            for log in logs:
+                log.unlink(missing_ok=True)
     if lead:
         (out / "config.json").write_text(json.dumps(meta, indent=2))
 
@@ -265,6 +261,15 @@ def run(
         (out / "eval.json").write_text(json.dumps(result, indent=2))
         _reward_curve(csv_path, out / "reward_curve.png")
     return RunResult(state=state, eval=result, out=out)
+
+
+def _truncate_log(path: Path, before_chunk: int) -> None:
+    """Keeps the rows of a per-chunk CSV log whose chunk precedes ``before_chunk``."""
+    if not path.exists():
+        return
+    with open(path) as f:
+        rows = [r for r in csv.DictReader(f) if int(r["chunk"]) < before_chunk]
+    _write_csv(path, rows, mode="w")
 
 
 def _write_csv(path: Path, rows: list[dict[str, Any]], mode: str = "a") -> None:
