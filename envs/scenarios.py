@@ -1,11 +1,12 @@
 """Scenarios: pure functions of a key returning ``(starts, goals)``, each ``[n_robots, 2]``.
 
-``random`` is the paper's training and 100-scenario evaluation distribution; ``crossing`` is its
-3-robot fully interactive scene (Fig. 6); ``one_sided`` and ``bilateral`` are the 6- and 12-robot
-generalization scenes (Fig. 7); ``circle_swap`` is the classical antipodal swap. The paper gives no
-coordinates for its fixed scenes; the ones here are chosen so that straight-line paths cross,
-and are documented on each function. Every function accepts a key (ignored unless the scene is
-random or jittered) so the set is uniform.
+``random`` is the paper's training and evaluation distribution; ``crossing`` is its 3-robot fully
+interactive scene (Fig. 6); ``one_sided`` and ``bilateral`` are the generalization scenes of Fig. 7
+(6 and 12 robots there), defined here for any team size with an arena that grows at a documented
+density (``scenario_arena``); ``circle_swap`` is the classical antipodal swap. The paper gives no
+coordinates for its fixed scenes; the ones here are chosen so that straight-line paths cross, and
+are documented on each function. Every function accepts a key (ignored unless the scene is random
+or jittered) so the set is uniform.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ __all__ = [
     "crossing",
     "get",
     "one_sided",
+    "density_arena",
     "random",
     "scenario_arena",
 ]
@@ -92,49 +94,107 @@ def crossing(key: jax.Array | None = None, jitter: float = 0.0) -> tuple[jax.Arr
     return _jittered(key, starts, goals, jitter)
 
 
+ONE_SIDED_DENSITY = 1.5
+"""Robots per m^2 of ``one_sided``'s arena (6 robots: the 2 m arena of the training scenes)."""
+BILATERAL_DENSITY = 2.0
+"""Robots per m^2 of ``bilateral``'s arena: denser than ``one_sided`` (the paper's 12-robot scene
+is "a smaller scenario scale to increase the difficulty")."""
+LANE_SPACING = 0.4
+"""Metres between the rows of ``one_sided`` and ``bilateral`` (and between ``one_sided``'s
+columns); above ``safe_distance`` with room for jitter."""
+WALL_MARGIN = 0.2
+"""Metres kept between a fixed scene's outermost robots and the walls."""
+
+
+def density_arena(num_robots: int, density: float, minimum: float = 1.0) -> float:
+    """Half-size of the square arena holding ``num_robots`` at ``density`` robots per m^2 (at
+    least ``minimum``)."""
+    return max(minimum, math.sqrt(num_robots / density) / 2)
+
+
+def _grid(num: int, half: float, cols_x: np.ndarray, rows: int) -> np.ndarray:
+    """``num`` points on ``len(cols_x)`` columns of ``rows`` rows spaced ``LANE_SPACING``,
+    centred in y, filled column by column (column order as given)."""
+    ys = (np.arange(rows) - (rows - 1) / 2) * LANE_SPACING
+    pts = [[float(x), float(y)] for x in cols_x for y in ys]
+    return np.asarray(pts[:num])
+
+
+def _max_rows(half: float) -> int:
+    return int(math.floor((2 * half - 2 * WALL_MARGIN) / LANE_SPACING + 1e-9)) + 1
+
+
 def one_sided(
     key: jax.Array | None = None, num_robots: int = 6, jitter: float = 0.0
 ) -> tuple[jax.Array, jax.Array]:
-    """Robots start in a column on the left (x = -0.8) and cross to the right (x = 0.8).
+    """All robots start in columns on the left and cross to the right side, goals in reversed
+    vertical order, so every pair of paths crosses (the paper's "all robots interact fully from
+    the same side to the other side").
 
-    Goals are in the reversed vertical order, so every pair of paths crosses (the paper's
-    "all robots interact fully from the same side to the other side"). Column spacing is 0.32 m.
+    The arena grows with the team at ``ONE_SIDED_DENSITY`` (``scenario_arena``): half-size
+    ``max(1, sqrt(n / 1.5) / 2)``, i.e. 1.0 m up to 6 robots, 1.41 m for 12, 2.0 m for 24. Rows
+    are ``LANE_SPACING`` apart; a column holds as many rows as fit ``WALL_MARGIN`` inside the
+    walls, and further columns stand ``LANE_SPACING`` closer to the centre. ``n = 6``: two
+    columns (``x = -0.8, -0.4``) of three rows.
     """
-    ys = (jnp.arange(num_robots) - (num_robots - 1) / 2) * 0.32
-    starts = jnp.stack([jnp.full(num_robots, -0.8), ys], axis=1)
-    goals = jnp.stack([jnp.full(num_robots, 0.8), ys[::-1]], axis=1)
+    half = density_arena(num_robots, ONE_SIDED_DENSITY)
+    rows = min(_max_rows(half), num_robots)
+    cols = math.ceil(num_robots / rows)
+    rows = math.ceil(num_robots / cols)  # balance the columns
+    x0 = half - WALL_MARGIN
+    xs = -x0 + LANE_SPACING * np.arange(cols)
+    left = _grid(num_robots, half, xs, rows)
+    starts = jnp.asarray(left)
+    goals = jnp.asarray(left[::-1] * np.array([-1.0, 1.0]))
     return _jittered(key, starts, goals, jitter)
 
 
 def bilateral(
     key: jax.Array | None = None, num_robots: int = 12, jitter: float = 0.0
 ) -> tuple[jax.Array, jax.Array]:
-    """Two groups in a small arena (half-size 0.8) cross in opposite directions, lane by lane.
+    """Two groups cross in opposite directions, lane by lane: half the robots stand in columns on
+    the left, half mirrored on the right, and every robot's goal is its mirror image in x, so each
+    lane holds head-on pairs.
 
-    Half the robots stand in two columns on the left (x = -0.7, -0.35), half mirrored on the
-    right; every robot's goal is its mirror image in x, so each lane holds two head-on pairs.
-    Needs an even ``num_robots`` >= 4; rows are spaced 0.4 m.
+    The arena grows with the team at ``BILATERAL_DENSITY`` (``scenario_arena``): half-size
+    ``max(1, sqrt(n / 2) / 2)``, i.e. 1.0 m up to 8 robots, 1.22 m for 12, 1.73 m for 24. Each
+    side has two columns (``x = +-(h - 0.2)`` and ``LANE_SPACING`` further in), more when the rows
+    do not fit. Needs an even ``num_robots`` >= 2.
     """
-    if num_robots < 4 or num_robots % 2:
-        raise ValueError(f"bilateral: num_robots must be even and >= 4, got {num_robots}")
+    if num_robots < 2 or num_robots % 2:
+        raise ValueError(f"bilateral: num_robots must be even and >= 2, got {num_robots}")
+    half = density_arena(num_robots, BILATERAL_DENSITY)
     per_side = num_robots // 2
-    rows = math.ceil(per_side / 2)
-    ys = (np.arange(rows) - (rows - 1) / 2) * 0.4
-    left = jnp.array([[x, float(y)] for y in ys for x in (-0.7, -0.35)][:per_side])
-    right = left * jnp.array([-1.0, 1.0])
-    starts = jnp.concatenate([left, right], axis=0)
+    cols = max(min(2, per_side), math.ceil(per_side / _max_rows(half)))
+    rows = math.ceil(per_side / cols)
+    xs = -(half - WALL_MARGIN) + LANE_SPACING * np.arange(cols)
+    left = _grid(per_side, half, xs, rows)
+    right = left * np.array([-1.0, 1.0])
+    starts = jnp.asarray(np.concatenate([left, right], axis=0))
     goals = starts * jnp.array([-1.0, 1.0])
     return _jittered(key, starts, goals, jitter)
 
 
 def circle_swap(
-    key: jax.Array | None = None, num_robots: int = 4, radius: float = 0.8, jitter: float = 0.0
+    key: jax.Array | None = None,
+    num_robots: int = 4,
+    radius: float | None = None,
+    jitter: float = 0.0,
 ) -> tuple[jax.Array, jax.Array]:
-    """Robots evenly spaced on a circle swap to the antipodal point (symmetric at 0 jitter)."""
+    """Robots evenly spaced on a circle swap to the antipodal point (symmetric at 0 jitter).
+
+    Default radius: 0.8 m, or larger for big teams so that neighbours stand ``LANE_SPACING``
+    apart on the circle (the arena grows with it, ``scenario_arena``).
+    """
+    r = _circle_radius(num_robots) if radius is None else radius
     ang = 2 * jnp.pi * jnp.arange(num_robots) / num_robots
-    starts = radius * jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=1)
+    starts = r * jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=1)
     goals = -starts
     return _jittered(key, starts, goals, jitter)
+
+
+def _circle_radius(num_robots: int) -> float:
+    return max(0.8, num_robots * LANE_SPACING / (2 * math.pi))
 
 
 SCENARIOS: dict[str, Callable[..., tuple[jax.Array, jax.Array]]] = {
@@ -145,13 +205,13 @@ SCENARIOS: dict[str, Callable[..., tuple[jax.Array, jax.Array]]] = {
     "circle_swap": circle_swap,
 }
 
-# Team size and arena half-size each fixed scene is designed for.
-_DEFAULTS: dict[str, tuple[int, float]] = {
-    "random": (3, 1.0),
-    "crossing": (3, 1.0),
-    "one_sided": (6, 1.0),
-    "bilateral": (12, 0.8),
-    "circle_swap": (4, 1.0),
+# Team size each scene is designed for.
+_DEFAULT_SIZE: dict[str, int] = {
+    "random": 3,
+    "crossing": 3,
+    "one_sided": 6,
+    "bilateral": 12,
+    "circle_swap": 4,
 }
 
 
@@ -162,7 +222,17 @@ def get(name: str) -> Callable[..., tuple[jax.Array, jax.Array]]:
     return SCENARIOS[name]
 
 
-def scenario_arena(name: str) -> tuple[int, float]:
-    """``(default num_robots, arena_half_size)`` for a scenario name."""
+def scenario_arena(name: str, num_robots: int | None = None) -> tuple[int, float]:
+    """``(num_robots, arena_half_size)`` of a scenario (``num_robots`` default: the size the
+    scene is designed for). ``random`` and ``crossing`` use the 2 m arena."""
     get(name)
-    return _DEFAULTS[name]
+    n = _DEFAULT_SIZE[name] if num_robots is None else int(num_robots)
+    if name == "crossing" and n != 3:
+        raise ValueError(f"crossing is a 3-robot scene, got num_robots={n}")
+    if name == "one_sided":
+        return n, density_arena(n, ONE_SIDED_DENSITY)
+    if name == "bilateral":
+        return n, density_arena(n, BILATERAL_DENSITY)
+    if name == "circle_swap":
+        return n, max(1.0, _circle_radius(n) + WALL_MARGIN)
+    return n, 1.0

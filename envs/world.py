@@ -1,8 +1,11 @@
 """The multi-robot point-mass world of Section II-B, as a stateless gymnax-style environment.
 
-Robots are a leading array axis. Dynamics are the multi-agent particle environments' double
-integrator; the reward is Eq. (13); the local observation is Eq. (11) made team-size agnostic; the
-global state for the centralized critic is Eq. (12).
+Robots are a leading array axis of ``num_robots`` *slots*. An episode's team may fill only the
+first ``n`` slots (``EnvState.active``): an inactive slot takes no part in the dynamics, the
+observations, the rewards, the collisions or the metrics, so one compiled program serves every team
+size up to the slot count. Dynamics are the multi-agent particle environments' double integrator;
+the reward is Eq. (13); the local observation is Eq. (11) in one of two readings (``obs_mode``);
+the global state for the centralized critic is Eq. (12).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from flax import struct
 from envs import scenarios as _scen
 
 __all__ = [
+    "OBS_MODES",
     "EnvParams",
     "EnvState",
     "MultiRobotEnv",
@@ -27,15 +31,28 @@ __all__ = [
     "validate_scene",
 ]
 
+OBS_MODES = ("relative", "paper")
+
 
 @struct.dataclass
 class EnvParams:
-    """World parameters. Fields marked static fix array shapes and cannot be traced."""
+    """World parameters. Fields marked static fix array shapes or the program and cannot be
+    traced; the others may be (``HParams.env`` sweeps them in one program)."""
 
     num_robots: int = struct.field(pytree_node=False, default=3)
-    """N, the team size (static)."""
+    """Robot slots N (static): the largest team an episode can hold."""
+    min_team_size: int = struct.field(pytree_node=False, default=0)
+    """Each ``reset`` draws the team size uniformly from ``[min_team_size, num_robots]`` and fills
+    the first slots; 0 means always ``num_robots`` (static)."""
     arena_half_size: float = 1.0
-    """The arena is ``[-h, h]^2``; positions are clipped to it and the outward velocity zeroed."""
+    """The arena is ``[-h, h]^2`` (unless a density range is set); positions are clipped to it and
+    the outward velocity zeroed."""
+    density_min: float = 0.0
+    """With ``density_max > 0``, each ``reset`` draws a density (robots per m^2) uniformly from
+    ``[density_min, density_max]`` and sizes the square arena to hold the episode's team at it:
+    ``h = sqrt(n / density) / 2``. 0 and 0: the fixed ``arena_half_size``."""
+    density_max: float = 0.0
+    """Upper end of the per-episode density range (0: no density range)."""
     dt: float = 0.1
     """Integration step in seconds (one front-end waypoint per step)."""
     damping: float = 0.25
@@ -50,18 +67,25 @@ class EnvParams:
     """Two robots collide when their centres are closer than this (``r_safe`` of Eq. (11))."""
     r_th: float = 0.2
     """Safety-margin threshold of Eq. (13): penalized while ``0 <= |p_i - p_j| - safe < r_th``."""
-    episode_length: int = 50
-    """Time limit in steps; reaching it is a truncation, not a termination."""
-    num_neighbors: int = struct.field(pytree_node=False, default=2)
+    episode_length: int = struct.field(pytree_node=False, default=50)
+    """Time limit in steps (static); reaching it is a truncation, not a termination."""
+    obs_mode: str = struct.field(pytree_node=False, default="relative")
+    """``"relative"``: everything relative to the robot (own velocity, goal offset, distances to
+    the four walls, the k nearest visible neighbours' relative positions and velocities), so the
+    observation means the same in any arena and team; ``"paper"``: Eq. (11) as printed (index
+    code, velocity, *absolute* position, goal offset, neighbours' relative positions)."""
+    num_neighbors: int = struct.field(pytree_node=False, default=4)
     """k, the number of nearest other robots in each observation (static)."""
-    sensing_radius: float = math.inf
-    """Neighbours farther than this are masked out of the observation (default: unlimited)."""
-    index_slots: int = struct.field(pytree_node=False, default=3)
-    """The robot index is observed as a one-hot of ``i mod index_slots`` (0: index not observed).
-
-    With the default 3, a policy trained on 3 robots sees the same code layout on 6 or 12, and
-    robot i of a larger team reads the code of the trained actor ``i mod 3`` it runs on."""
-    observe_neighbor_velocity: bool = struct.field(pytree_node=False, default=False)
+    sensing_radius: float = 1.0
+    """A robot sees the other robots within this distance (centre to centre) and the walls within
+    it (wall distances are clipped to it in ``relative`` mode); ``inf``: unlimited."""
+    goal_obs_clip: float = 2.0
+    """``relative`` mode: the goal offset is shortened to at most this length (metres), so goals
+    farther than training ever placed them read as "far, in this direction"."""
+    index_slots: int = struct.field(pytree_node=False, default=0)
+    """Observe the robot index as a one-hot of ``i mod index_slots`` (0: not observed). The
+    ``paper`` preset uses 3 (Eq. (11)'s index ``i``)."""
+    observe_neighbor_velocity: bool = struct.field(pytree_node=False, default=True)
     """Add each neighbour's relative velocity to its observation slot (paper: positions only)."""
     global_state_velocities: bool = struct.field(pytree_node=False, default=False)
     """Add all velocities to the critic's global state (paper, Eq. (12): positions and goals)."""
@@ -79,43 +103,77 @@ class EnvParams:
     """Eq. (13)'s case order: the goal reward wins over the collision penalty (paper). ``False``
     puts the collision case first, so a robot parked on its goal still pays for being hit."""
     terminate_on_success: bool = struct.field(pytree_node=False, default=False)
-    """End the episode (a true terminal) once every robot is within ``goal_radius`` at once.
+    """End the episode (a true terminal) once every active robot is within ``goal_radius``.
 
     Off by default: with the paper's +1 per step at the goal, terminating would make finishing
     together worth less than hovering, so episodes end by the time limit only."""
 
+    @property
+    def team_range(self) -> tuple[int, int]:
+        """``(smallest, largest)`` team size a ``reset`` draws."""
+        return (self.min_team_size or self.num_robots, self.num_robots)
+
 
 @struct.dataclass
 class EnvState:
-    pos: jax.Array  # [n_robots, 2] positions
-    vel: jax.Array  # [n_robots, 2] velocities
+    pos: jax.Array  # [n_robots, 2] positions (inactive slots: parked, ignored)
+    vel: jax.Array  # [n_robots, 2] velocities (inactive slots: zero)
     goal: jax.Array  # [n_robots, 2] goal positions
+    active: jax.Array  # [n_robots] bool, the slots holding this episode's team
+    arena: jax.Array  # [] float32, this episode's arena half-size h
     time: jax.Array  # [] int32, steps taken in this episode
 
 
-def obs_dim(params: EnvParams) -> int:
-    """Width of one robot's observation: index code, v, p, goal - p, k neighbour slots, r_safe."""
-    slot = 5 if params.observe_neighbor_velocity else 3
-    return params.index_slots + 6 + params.num_neighbors * slot + 1
+def _slot_width(params: EnvParams) -> int:
+    return 5 if params.observe_neighbor_velocity else 3
 
 
 def obs_layout(params: EnvParams) -> dict[str, slice]:
-    """Named column slices of the observation (``index``, ``vel``, ``pos``, ``goal_rel``,
-    ``neighbors`` -- k slots of [rel_pos(2), rel_vel(2) if observed, mask(1)] -- and ``r_safe``)."""
-    slot = 5 if params.observe_neighbor_velocity else 3
-    o = params.index_slots
-    return {
-        "index": slice(0, o),
-        "vel": slice(o, o + 2),
-        "pos": slice(o + 2, o + 4),
-        "goal_rel": slice(o + 4, o + 6),
-        "neighbors": slice(o + 6, o + 6 + params.num_neighbors * slot),
-        "r_safe": slice(o + 6 + params.num_neighbors * slot, o + 7 + params.num_neighbors * slot),
-    }
+    """Named column slices of one robot's observation.
+
+    ``relative``: ``index`` (if observed), ``vel``, ``goal_rel``, ``walls`` (distances to the +x,
+    -x, +y, -y walls), ``neighbors`` (k slots of [rel_pos(2), rel_vel(2) if observed, mask(1)]),
+    ``r_safe``. ``paper``: ``index``, ``vel``, ``pos``, ``goal_rel``, ``neighbors``, ``r_safe``.
+    """
+    out, o = {}, 0
+
+    def add(name: str, width: int) -> None:
+        nonlocal o
+        out[name] = slice(o, o + width)
+        o += width
+
+    add("index", params.index_slots)
+    add("vel", 2)
+    if params.obs_mode == "paper":
+        add("pos", 2)
+        add("goal_rel", 2)
+    else:
+        add("goal_rel", 2)
+        add("walls", 4)
+    add("neighbors", params.num_neighbors * _slot_width(params))
+    add("r_safe", 1)
+    return out
+
+
+def obs_dim(params: EnvParams) -> int:
+    """Width of one robot's observation (``obs_layout``); independent of the team size."""
+    return max(s.stop for s in obs_layout(params).values())
 
 
 def _concrete(x: Any) -> bool:
     return not isinstance(x, jax.core.Tracer)
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int | np.integer) or (
+        np.ndim(value) == 0 and np.issubdtype(np.asarray(value).dtype, np.integer)
+    )
+
+
+def placement_capacity(safe_distance: float) -> float:
+    """Robots per m^2 that ``scenarios.random`` separates reliably: 40 % of the hexagonal packing
+    density of discs of diameter ``safe_distance``."""
+    return 0.4 * 0.9069 / (math.pi * (safe_distance / 2) ** 2)
 
 
 def validate_params(params: EnvParams) -> None:
@@ -130,19 +188,22 @@ def validate_params(params: EnvParams) -> None:
         if not bool(np.all(ok(np.asarray(value)))):
             raise ValueError(f"EnvParams.{name} must be {want}, got {value!r}")
 
-    for name in ("num_robots", "num_neighbors", "index_slots", "episode_length"):
-        value = getattr(params, name)
-        if not _concrete(value):
-            continue
-        integral = isinstance(value, int | np.integer) or (
-            np.ndim(value) == 0 and np.issubdtype(np.asarray(value).dtype, np.integer)
-        )
-        if not integral:
-            raise TypeError(f"EnvParams.{name} must be an int, got {type(value).__name__}")
+    for name in ("num_robots", "min_team_size", "num_neighbors", "index_slots", "episode_length"):
+        if not _is_int(getattr(params, name)):
+            raise TypeError(
+                f"EnvParams.{name} must be an int, got {type(getattr(params, name)).__name__}"
+            )
     check("num_robots", lambda v: v >= 1, ">= 1")
     check("num_neighbors", lambda v: v >= 0, ">= 0")
     check("index_slots", lambda v: v >= 0, ">= 0")
     check("episode_length", lambda v: v >= 1, ">= 1")
+    if not 0 <= params.min_team_size <= params.num_robots:
+        raise ValueError(
+            f"EnvParams.min_team_size must be in [0, num_robots={params.num_robots}] "
+            f"(0: always num_robots), got {params.min_team_size}"
+        )
+    if params.obs_mode not in OBS_MODES:
+        raise ValueError(f"EnvParams.obs_mode must be one of {OBS_MODES}, got {params.obs_mode!r}")
     for name in (
         "arena_half_size",
         "dt",
@@ -154,6 +215,7 @@ def validate_params(params: EnvParams) -> None:
     ):
         check(name, lambda v: np.isfinite(v) & (v > 0), "positive and finite")
     check("sensing_radius", lambda v: (v > 0) & ~np.isnan(v), "positive (inf: unlimited)")
+    check("goal_obs_clip", lambda v: (v > 0) & ~np.isnan(v), "positive (inf: unclipped)")
     check("damping", lambda v: (v >= 0) & (v < 1), "in [0, 1)")
     for name in (
         "goal_reward",
@@ -163,32 +225,60 @@ def validate_params(params: EnvParams) -> None:
         "progress_scale",
     ):
         check(name, np.isfinite, "finite")
-    if all(_concrete(getattr(params, f)) for f in ("arena_half_size", "safe_distance")):
-        # 40% of the hexagonal-packing count of discs of diameter safe_distance in the arena:
-        # the rejection sampler of scenarios.random separates that many reliably.
+    for name in ("density_min", "density_max"):
+        check(name, lambda v: np.isfinite(v) & (v >= 0), ">= 0 and finite")
+    names = ("density_min", "density_max", "safe_distance", "arena_half_size")
+    if not all(_concrete(getattr(params, f)) for f in names):
+        return
+    dmin, dmax = float(params.density_min), float(params.density_max)
+    capacity = placement_capacity(float(params.safe_distance))
+    if dmax > 0:
+        if not 0 < dmin <= dmax:
+            raise ValueError(
+                f"EnvParams.density_min must be in (0, density_max={dmax}] when a density range "
+                f"is set, got {dmin}"
+            )
+        if dmax > capacity:
+            raise ValueError(
+                f"EnvParams.density_max={dmax} robots/m^2 is too high to place robots "
+                f"safe_distance={params.safe_distance} apart (at most {capacity:.2f} fit reliably)"
+            )
+    elif dmin > 0:
+        raise ValueError(f"EnvParams.density_min={dmin} needs density_max > 0 (a density range)")
+    else:
         side = 2 * float(params.arena_half_size)
-        capacity = 0.9069 * side**2 / (math.pi * (float(params.safe_distance) / 2) ** 2)
-        if params.num_robots > 0.4 * capacity:
+        fits = int(capacity * side**2)
+        if params.num_robots > fits:
             raise ValueError(
                 f"EnvParams: arena_half_size={params.arena_half_size} is too small to place "
                 f"num_robots={params.num_robots} robots safe_distance={params.safe_distance} apart "
-                f"(at most {int(0.4 * capacity)} fit reliably)"
+                f"(at most {fits} fit reliably)"
             )
 
 
-def validate_scene(starts: Any, goals: Any, params: EnvParams) -> None:
-    """Checks concrete starts/goals: shape, finiteness, inside the arena, pairwise separation."""
-    n = params.num_robots
-    for name, arr in (("starts", starts), ("goals", goals)):
-        if not _concrete(arr):
-            continue
-        a = np.asarray(arr, dtype=np.float64)
-        if a.shape != (n, 2):
-            raise ValueError(f"{name} must have shape [num_robots={n}, 2], got {list(a.shape)}")
+def validate_scene(starts: Any, goals: Any, params: EnvParams, arena: float | None = None) -> None:
+    """Checks concrete starts/goals ``[n, 2]`` (n <= num_robots): finiteness, inside the arena
+    (``arena`` or ``params.arena_half_size``), pairwise separation."""
+    if not _concrete(starts) or not _concrete(goals):
+        return
+    n_slots = params.num_robots
+    s = np.asarray(starts, dtype=np.float64)
+    g = np.asarray(goals, dtype=np.float64)
+    if s.ndim != 2 or s.shape[-1] != 2 or not 1 <= s.shape[0] <= n_slots:
+        raise ValueError(
+            f"starts must have shape [n, 2] with 1 <= n <= num_robots={n_slots}, "
+            f"got {list(s.shape)}"
+        )
+    if g.shape != s.shape:
+        raise ValueError(
+            f"goals must have the shape of starts {list(s.shape)}, got {list(g.shape)}"
+        )
+    h = float(params.arena_half_size if arena is None else arena)
+    n = s.shape[0]
+    for name, a in (("starts", s), ("goals", g)):
         bad = ~np.isfinite(a).all(axis=1)
         if bad.any():
             raise ValueError(f"{name}[{int(np.argmax(bad))}] is not finite: {a[np.argmax(bad)]}")
-        h = float(params.arena_half_size)
         out = (np.abs(a) > h + 1e-9).any(axis=1)
         if out.any():
             i = int(np.argmax(out))
@@ -204,16 +294,18 @@ def validate_scene(starts: Any, goals: Any, params: EnvParams) -> None:
                 )
 
 
-def _pairwise(pos: jax.Array) -> jax.Array:
-    """``[N, N]`` centre distances with ``inf`` on the diagonal."""
+def pairwise_distance(pos: jax.Array, active: jax.Array) -> jax.Array:
+    """``[N, N]`` centre distances, ``inf`` on the diagonal and for any pair with an inactive
+    slot."""
     n = pos.shape[0]
     diff = pos[:, None, :] - pos[None, :, :]
     d = jnp.sqrt(jnp.sum(diff**2, axis=-1) + jnp.eye(n))  # +eye keeps sqrt'(0) finite
-    return jnp.where(jnp.eye(n, dtype=bool), jnp.inf, d)
+    both = active[:, None] & active[None, :] & ~jnp.eye(n, dtype=bool)
+    return jnp.where(both, d, jnp.inf)
 
 
 class MultiRobotEnv:
-    """Stateless N-robot world: ``reset(key, params)`` and the six-value ``step``.
+    """Stateless N-slot world: ``reset(key, params)`` and the six-value ``step``.
 
     ``step`` auto-resets finished episodes (gymnax convention) and returns the last observation
     of the finished episode in ``info["final_obs"]``; ``step_env`` is the bare transition.
@@ -234,31 +326,65 @@ class MultiRobotEnv:
         return params.num_robots * (6 if params.global_state_velocities else 4)
 
     # ------------------------------------------------------------------ reset
+    def sample_scene(
+        self, key: jax.Array, params: EnvParams
+    ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+        """A ``random`` scene of the training distribution: ``starts, goals [N, 2]``, the active
+        mask ``[N]`` (the first ``n`` slots, ``n`` uniform in ``team_range``) and the arena ``h``.
+        """
+        k_n, k_d, k_s = jax.random.split(key, 3)
+        lo, hi = params.team_range
+        n_slots = params.num_robots
+        n = jax.random.randint(k_n, (), lo, hi + 1) if lo < hi else jnp.int32(hi)
+        density = jax.random.uniform(k_d, (), minval=params.density_min, maxval=params.density_max)
+        h_density = jnp.sqrt(n.astype(jnp.float32) / jnp.maximum(density, 1e-6)) / 2
+        h = jnp.where(params.density_max > 0, h_density, params.arena_half_size)
+        h = h.astype(jnp.float32)
+        starts, goals = _scen.random(k_s, n_slots, h, params.safe_distance)
+        return starts, goals, jnp.arange(n_slots) < n, h
+
     def reset(self, key: jax.Array, params: EnvParams) -> tuple[jax.Array, EnvState]:
-        """A new ``random`` scene (Section IV's training distribution), zero velocities."""
+        """A new scene of the training distribution (``sample_scene``), zero velocities."""
         validate_params(params)
-        starts, goals = _scen.random(
-            key, params.num_robots, params.arena_half_size, params.safe_distance
-        )
-        return self._start(starts, goals, params)
+        starts, goals, active, arena = self.sample_scene(key, params)
+        return self.init_state(starts, goals, params, active, arena)
 
     def reset_to(
-        self, starts: jax.Array, goals: jax.Array, params: EnvParams
+        self,
+        starts: jax.Array,
+        goals: jax.Array,
+        params: EnvParams,
+        arena: float | jax.Array | None = None,
     ) -> tuple[jax.Array, EnvState]:
-        """Starts from a given scene (``[N, 2]`` each) at zero velocity; validated when concrete."""
+        """Starts a given scene of ``n <= num_robots`` robots (``[n, 2]`` each) at zero velocity in
+        the first ``n`` slots (the rest inactive), in the arena ``arena`` (default
+        ``params.arena_half_size``). Validated when concrete."""
         validate_params(params)
-        validate_scene(starts, goals, params)
-        return self._start(
-            jnp.asarray(starts, jnp.float32), jnp.asarray(goals, jnp.float32), params
-        )
+        validate_scene(starts, goals, params, None if not _concrete(arena) else arena)
+        starts = jnp.asarray(starts, jnp.float32)
+        goals = jnp.asarray(goals, jnp.float32)
+        n, pad = starts.shape[0], params.num_robots - starts.shape[0]
+        starts = jnp.pad(starts, ((0, pad), (0, 0)))
+        goals = jnp.pad(goals, ((0, pad), (0, 0)))
+        active = jnp.arange(params.num_robots) < n
+        return self.init_state(starts, goals, params, active, arena)
 
-    def _start(
-        self, starts: jax.Array, goals: jax.Array, params: EnvParams
+    def init_state(
+        self,
+        starts: jax.Array,
+        goals: jax.Array,
+        params: EnvParams,
+        active: jax.Array | None = None,
+        arena: float | jax.Array | None = None,
     ) -> tuple[jax.Array, EnvState]:
+        """The state at rest on ``starts [N, 2]`` (no validation): ``(obs, state)``."""
+        n = params.num_robots
         state = EnvState(
-            pos=starts.astype(jnp.float32),
-            vel=jnp.zeros_like(starts, jnp.float32),
-            goal=goals.astype(jnp.float32),
+            pos=jnp.asarray(starts, jnp.float32),
+            vel=jnp.zeros((n, 2), jnp.float32),
+            goal=jnp.asarray(goals, jnp.float32),
+            active=jnp.ones((n,), bool) if active is None else jnp.asarray(active, bool),
+            arena=jnp.asarray(params.arena_half_size if arena is None else arena, jnp.float32),
             time=jnp.zeros((), jnp.int32),
         )
         return self.get_obs(state, params), state
@@ -275,22 +401,22 @@ class MultiRobotEnv:
             raise ValueError(
                 f"action must have shape [num_robots={n}, 2], got {list(action.shape)}"
             )
-        invalid = ~jnp.isfinite(action).all(axis=-1)  # [N]
-        action = jnp.where(invalid[:, None], 0.0, action)
+        invalid = ~jnp.isfinite(action).all(axis=-1) & state.active  # [N]
+        action = jnp.where(invalid[:, None] | ~state.active[:, None], 0.0, action)
         accel = jnp.clip(action, -1.0, 1.0) * params.max_accel
         vel = (1.0 - params.damping) * state.vel + accel * params.dt
         speed = jnp.linalg.norm(vel, axis=-1, keepdims=True)
         vel = vel * jnp.minimum(1.0, params.max_speed / jnp.maximum(speed, 1e-12))
         pos = state.pos + vel * params.dt
-        h = params.arena_half_size
+        h = state.arena
         hit_wall = jnp.abs(pos) > h
         pos = jnp.clip(pos, -h, h)
         vel = jnp.where(hit_wall, 0.0, vel)
-        new = EnvState(pos=pos, vel=vel, goal=state.goal, time=state.time + 1)
+        new = state.replace(pos=pos, vel=vel, time=state.time + 1)
 
         reward, info = self._reward(state, new, params)
         info["invalid_action"] = invalid
-        all_reached = info["reached"].all()
+        all_reached = (info["reached"] | ~state.active).all()
         terminated = all_reached if params.terminate_on_success else jnp.zeros((), bool)
         truncated = (new.time >= params.episode_length) & ~terminated
         return self.get_obs(new, params), new, reward, terminated, truncated, info
@@ -346,13 +472,14 @@ class MultiRobotEnv:
         self, old: EnvState, new: EnvState, params: EnvParams
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
         """Eq. (13) per robot on the new state, cases in the paper's order (collision first when
-        ``goal_first`` is False)."""
+        ``goal_first`` is False); zero for inactive slots."""
         d_goal = jnp.linalg.norm(new.pos - new.goal, axis=-1)
         d_goal_old = jnp.linalg.norm(old.pos - old.goal, axis=-1)
-        reached = d_goal < params.goal_radius
-        dist = _pairwise(new.pos)  # [N, N]
-        margin = dist.min(axis=1) - params.safe_distance  # [N], +inf for N = 1
-        collide = margin < 0
+        act = new.active
+        reached = (d_goal < params.goal_radius) & act
+        dist = pairwise_distance(new.pos, act)  # [N, N]
+        margin = dist.min(axis=1) - params.safe_distance  # [N], +inf without active neighbours
+        collide = (margin < 0) & act
         near = (margin >= 0) & (margin < params.r_th)
         shaped = jnp.where(
             near,
@@ -367,55 +494,83 @@ class MultiRobotEnv:
             reward = jnp.where(
                 collide, params.collision_penalty, jnp.where(reached, params.goal_reward, shaped)
             )
+        reward = jnp.where(act, reward, 0.0)
         pair_collide = jnp.triu(dist < params.safe_distance, k=1)
         info = {
-            "reached": reached,  # [N] within goal_radius now
-            "collisions": collide,  # [N] closer than safe_distance to some robot now
+            "reached": reached,  # [N] active and within goal_radius now
+            "collisions": collide,  # [N] closer than safe_distance to some active robot now
             "collision_pairs": pair_collide.sum().astype(jnp.int32),  # [] pairs in collision
-            "min_distance": dist.min(),  # [] smallest pairwise centre distance (inf if N = 1)
+            "min_distance": dist.min(),  # [] smallest pairwise distance (inf below two robots)
             "goal_distance": d_goal,  # [N]
         }
         return reward.astype(jnp.float32), info
 
     # ------------------------------------------------------------------ views
     def get_obs(self, state: EnvState, params: EnvParams) -> jax.Array:
-        """Eq. (11) for every robot: ``[N, obs_dim]``.
+        """Eq. (11) for every slot: ``[N, obs_dim]`` (rows of inactive slots are zero).
 
-        Layout: one-hot of ``i mod index_slots``; own velocity; own position; goal minus position;
-        for each of the k nearest others (sorted by distance), relative position
-        (``p_j - p_i``), relative velocity if enabled, and a 1/0 mask (0: absent or beyond
-        ``sensing_radius``; masked slots are zero); ``safe_distance``.
+        ``relative`` layout: index code (if ``index_slots``), own velocity, goal offset (length
+        clipped to ``goal_obs_clip``), distances to the +x, -x, +y and -y walls (clipped to
+        ``sensing_radius``), the k nearest *visible* other robots (active and within
+        ``sensing_radius``, nearest first: relative position ``p_j - p_i``, relative velocity if
+        enabled, a 1/0 mask; missing slots are zero), ``safe_distance``. ``paper`` layout: index
+        code, own velocity, own absolute position, goal offset, the k neighbour slots,
+        ``safe_distance`` (see ``obs_layout``).
         """
         n, k = params.num_robots, params.num_neighbors
-        idx = jnp.arange(n)
+        act = state.active
         parts = []
         if params.index_slots:
-            parts.append(jax.nn.one_hot(idx % params.index_slots, params.index_slots))
-        parts += [state.vel, state.pos, state.goal - state.pos]
+            parts.append(jax.nn.one_hot(jnp.arange(n) % params.index_slots, params.index_slots))
+        goal_rel = state.goal - state.pos
+        parts.append(state.vel)
+        if params.obs_mode == "paper":
+            parts += [state.pos, goal_rel]
+        else:
+            g = jnp.linalg.norm(goal_rel, axis=-1, keepdims=True)
+            parts.append(goal_rel * jnp.minimum(1.0, params.goal_obs_clip / jnp.maximum(g, 1e-9)))
+            h = state.arena
+            walls = jnp.stack(
+                [
+                    h - state.pos[:, 0],
+                    h + state.pos[:, 0],
+                    h - state.pos[:, 1],
+                    h + state.pos[:, 1],
+                ],
+                axis=-1,
+            )
+            parts.append(jnp.minimum(walls, params.sensing_radius))
         if k:
-            dist = _pairwise(state.pos)  # [N, N]
-            kk = min(k, n - 1)
-            if kk > 0:
-                neg, nbr = jax.lax.top_k(-dist, kk)  # [N, kk] nearest first
-                d = -neg
-                visible = (d <= params.sensing_radius)[..., None]
-                rel_p = state.pos[nbr] - state.pos[:, None, :]
-                fields = [rel_p]
-                if params.observe_neighbor_velocity:
-                    fields.append(state.vel[nbr] - state.vel[:, None, :])
-                slot = jnp.concatenate(fields, axis=-1) * visible
-                slot = jnp.concatenate([slot, visible.astype(slot.dtype)], axis=-1)
-            else:
-                slot = jnp.zeros((n, 0, 5 if params.observe_neighbor_velocity else 3))
-            pad = k - slot.shape[1]
-            slot = jnp.pad(slot, ((0, 0), (0, pad), (0, 0)))
-            parts.append(slot.reshape(n, -1))
+            parts.append(self._neighbor_slots(state, params).reshape(n, -1))
         parts.append(jnp.full((n, 1), params.safe_distance, jnp.float32))
-        return jnp.concatenate([p.astype(jnp.float32) for p in parts], axis=-1)
+        obs = jnp.concatenate([p.astype(jnp.float32) for p in parts], axis=-1)
+        return jnp.where(act[:, None], obs, 0.0)
+
+    def _neighbor_slots(self, state: EnvState, params: EnvParams) -> jax.Array:
+        """``[N, k, width]``: the k nearest visible others of every slot, nearest first."""
+        n, k = params.num_robots, params.num_neighbors
+        width = _slot_width(params)
+        kk = min(k, n - 1)
+        if kk <= 0:
+            return jnp.zeros((n, k, width), jnp.float32)
+        dist = pairwise_distance(state.pos, state.active)  # [N, N]
+        neg, nbr = jax.lax.top_k(-dist, kk)  # [N, kk] nearest first
+        visible = (-neg <= params.sensing_radius)[..., None]  # inf (inactive) is never visible
+        fields = [state.pos[nbr] - state.pos[:, None, :]]
+        if params.observe_neighbor_velocity:
+            fields.append(state.vel[nbr] - state.vel[:, None, :])
+        slot = jnp.concatenate(fields, axis=-1) * visible
+        slot = jnp.concatenate([slot, visible.astype(slot.dtype)], axis=-1)
+        return jnp.pad(slot, ((0, 0), (0, k - kk), (0, 0)))
 
     def global_state(self, state: EnvState, params: EnvParams) -> jax.Array:
-        """Eq. (12): all positions then all goals (then velocities if enabled), flat ``[N*4]``."""
-        parts = [state.pos.reshape(-1), state.goal.reshape(-1)]
+        """Eq. (12): all positions then all goals (then velocities if enabled), flat ``[N*4]``;
+        inactive slots are zero."""
+        m = state.active[:, None]
+        parts = [
+            jnp.where(m, state.pos, 0.0).reshape(-1),
+            jnp.where(m, state.goal, 0.0).reshape(-1),
+        ]
         if params.global_state_velocities:
-            parts.append(state.vel.reshape(-1))
+            parts.append(jnp.where(m, state.vel, 0.0).reshape(-1))
         return jnp.concatenate(parts)

@@ -11,20 +11,35 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from masac_jax.networks import CriticInput
+
 __all__ = ["BufferState", "Transition", "buffer_add", "buffer_init", "buffer_sample"]
 
 
 @struct.dataclass
 class Transition:
-    """One joint transition (Algorithm 1, line 10); a batch adds leading axes."""
+    """One joint transition (Algorithm 1, line 10); a batch adds leading axes.
 
-    gstate: jax.Array  # [G] global state s_t, Eq. (12)
+    Besides the local observations, it keeps the true state the centralized critics read
+    (positions, velocities, goals and the active slots; Eq. (12) is built from them)."""
+
     obs: jax.Array  # [N, obs_dim] local observations o_t
     action: jax.Array  # [N, 2] joint action a_t
-    reward: jax.Array  # [N] per-robot rewards r_t
-    next_gstate: jax.Array  # [G] s_{t+1}
+    reward: jax.Array  # [N] per-robot rewards r_t (0 for inactive slots)
     next_obs: jax.Array  # [N, obs_dim] o_{t+1} (before any auto-reset)
     terminated: jax.Array  # [] true terminal: no bootstrap (a truncation bootstraps)
+    pos: jax.Array  # [N, 2] positions at t
+    vel: jax.Array  # [N, 2] velocities at t
+    next_pos: jax.Array  # [N, 2] positions at t+1 (before any auto-reset)
+    next_vel: jax.Array  # [N, 2] velocities at t+1
+    goal: jax.Array  # [N, 2] goals
+    active: jax.Array  # [N] bool, the slots holding the team
+
+    def critic_input(self) -> CriticInput:
+        return CriticInput(self.obs, self.pos, self.vel, self.goal, self.active)
+
+    def next_critic_input(self) -> CriticInput:
+        return CriticInput(self.next_obs, self.next_pos, self.next_vel, self.goal, self.active)
 
 
 @struct.dataclass

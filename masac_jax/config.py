@@ -16,9 +16,19 @@ from typing import Any, Literal
 import jax.numpy as jnp
 from flax import struct
 
-from envs import EnvParams, validate_params
+from envs import EnvParams, obs_dim, validate_params
 
-__all__ = ["HParams", "PRESETS", "TrainConfig", "config_from_dict", "config_to_dict"]
+__all__ = [
+    "ALGORITHM_NAMES",
+    "HParams",
+    "PRESETS",
+    "TrainConfig",
+    "config_from_dict",
+    "config_to_dict",
+]
+
+ALGORITHM_NAMES = ("masac",)
+"""Learners ``masac_jax.algos`` provides (``TrainConfig.algorithm``)."""
 
 
 @struct.dataclass
@@ -69,13 +79,24 @@ class TrainConfig:
     """Hidden widths of each decentralized actor (paper: [500, 128])."""
     critic_hidden: tuple[int, ...] = (1024, 512, 300)
     """Hidden widths of each of the twin centralized critics (paper: [1024, 512, 300])."""
-    critic_mode: Literal["per_robot", "ego", "team"] = "per_robot"
-    """``per_robot``: one Q head per robot on its own reward r_i (Eq. (6) and Algorithm 1's
-    theta_i); ``ego``: the same per-robot Q, one network shared by the robots, each reading the
-    joint input reordered so that it comes first; ``team``: one Q of the summed reward with the
-    summed entropy bonus."""
-    share_actor_params: bool = False
-    """One actor network for all robots (with the index code in the observation) instead of N."""
+    algorithm: str = "masac"
+    """The learner (``masac_jax.algos.ALGORITHMS``): ``masac`` (the paper's), ``maddpg``,
+    ``matd3`` or ``maac``."""
+    critic: Literal["knn", "deepsets", "attention", "per_robot", "team"] = "knn"
+    """Centralized critic (``masac_jax.networks``). Local, any team size: ``knn`` (robot i's
+    observation and action plus the ``critic_neighbors`` nearest other robots' ego-frame state
+    and actions), ``deepsets`` (a pooled encoding of all other robots), ``attention`` (MAAC's).
+    Global, fixed team (``min_team_size`` 0): ``per_robot`` (one Q head per robot on Eq. (12)'s
+    global state, every observation and the joint action; Algorithm 1's theta_i) and ``team``
+    (one Q of the summed reward and summed entropy bonus)."""
+    critic_neighbors: int = 5
+    """k of the ``knn`` critic (the critic sees this many nearest robots, at any distance)."""
+    critic_embed: int = 64
+    """Encoding width of the ``deepsets`` and ``attention`` critics."""
+    attention_heads: int = 4
+    """Attention heads of the ``attention`` critic (MAAC: 4)."""
+    share_actor_params: bool = True
+    """One actor network for all robots (any team size) instead of one per robot slot."""
     actor_delay: int = 1
     """Actor and temperature update every ``actor_delay`` critic updates (paper: 1)."""
     tau: float = 0.005
@@ -100,8 +121,12 @@ class TrainConfig:
     """Default of ``HParams.reward_scale`` (paper: "reward scaling", value not given)."""
     grad_clip: float = 0.0
     """Global-norm gradient clip for all networks (0: off)."""
-    eval_episodes: int = 100
-    """Held-out random scenarios per evaluation (keys disjoint from training)."""
+    eval_episodes: int = 200
+    """Validation scenes per case and evaluation (keys disjoint from training and from the test
+    scenes that results are reported on)."""
+    eval_cases: tuple[str, ...] = ("random3", "random6")
+    """Validation cases (``masac_jax.evaluate.CASES``) that pick the checkpoint: score = mean over
+    the cases of success minus the share of episodes with a collision."""
     eval_every_chunks: int = 4
     """Evaluate (and checkpoint) every this many chunks, and at the end."""
     seed: int = 0
@@ -111,6 +136,11 @@ class TrainConfig:
     @property
     def num_robots(self) -> int:
         return self.env.num_robots
+
+    @property
+    def obs_dim(self) -> int:
+        """Width of one robot's observation in ``env``."""
+        return obs_dim(self.env)
 
     @property
     def env_steps_per_iter(self) -> int:
@@ -189,10 +219,36 @@ class TrainConfig:
                 raise ValueError(
                     f"TrainConfig.{name} must be non-empty positive widths, got {widths!r}"
                 )
-        if self.critic_mode not in ("per_robot", "ego", "team"):
+        from masac_jax.evaluate import CASES
+        from masac_jax.networks import CRITICS, LOCAL_CRITICS
+
+        if self.algorithm not in ALGORITHM_NAMES:
             raise ValueError(
-                f"TrainConfig.critic_mode must be 'per_robot', 'ego' or 'team', "
-                f"got {self.critic_mode!r}"
+                f"TrainConfig.algorithm must be one of {ALGORITHM_NAMES}, got {self.algorithm!r}"
+            )
+        if self.critic not in CRITICS:
+            raise ValueError(f"TrainConfig.critic must be one of {CRITICS}, got {self.critic!r}")
+        lo, hi = self.env.team_range
+        if self.critic not in LOCAL_CRITICS and lo != hi:
+            raise ValueError(
+                f"TrainConfig.critic={self.critic!r} reads a fixed-size global state; with a "
+                f"team-size range ({lo}..{hi}) use one of {LOCAL_CRITICS}"
+            )
+        if self.algorithm == "maac" and self.critic != "attention":
+            raise ValueError("TrainConfig.critic must be 'attention' for algorithm='maac'")
+        for name in ("critic_neighbors", "critic_embed", "attention_heads"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"TrainConfig.{name} must be an int >= 1, got {value!r}")
+        if self.critic_embed % self.attention_heads:
+            raise ValueError(
+                f"TrainConfig.critic_embed={self.critic_embed} must be a multiple of "
+                f"attention_heads={self.attention_heads}"
+            )
+        if not self.eval_cases or any(c not in CASES for c in self.eval_cases):
+            raise ValueError(
+                f"TrainConfig.eval_cases must be a non-empty tuple of {sorted(CASES)}, "
+                f"got {self.eval_cases!r}"
             )
         checks = {
             "tau": (0 < self.tau <= 1, "in (0, 1]"),
@@ -221,16 +277,22 @@ def config_from_dict(d: dict[str, Any]) -> TrainConfig:
     """Inverse of ``config_to_dict``."""
     d = dict(d)
     env = EnvParams(**d.pop("env"))
-    for name in ("actor_hidden", "critic_hidden"):
-        d[name] = tuple(d[name])
+    for name in ("actor_hidden", "critic_hidden", "eval_cases"):
+        if name in d:
+            d[name] = tuple(d[name])
     return TrainConfig(env=env, **d)
 
 
 PRESETS: dict[str, TrainConfig] = {
-    # What learns the 3-robot task fastest on a 2-core laptop CPU (see the README's recipe).
+    # The default: one shared policy for any team size, trained on mixed teams at mixed densities
+    # on a 2-core laptop CPU (see docs/training.md for the measurements behind each choice).
     "cpu": TrainConfig(
         env=EnvParams(
-            observe_neighbor_velocity=True,
+            num_robots=6,
+            min_team_size=2,
+            density_min=0.75,
+            density_max=1.75,
+            episode_length=80,
             progress_scale=5.0,
             margin_penalty=-0.2,
             margin_slope=1.0,
@@ -247,7 +309,7 @@ PRESETS: dict[str, TrainConfig] = {
         batch_size=128,
         actor_hidden=(128, 128),
         critic_hidden=(256, 256),
-        critic_mode="ego",
+        critic="knn",
         share_actor_params=True,
         alpha_init=0.01,
         lr_actor=3e-4,
@@ -255,8 +317,16 @@ PRESETS: dict[str, TrainConfig] = {
         gamma=0.95,
         eval_every_chunks=8,
     ),
-    # Table II of the paper, exactly; the paper's reward.
+    # Table II of the paper, exactly; the paper's reward and its Eq. (11) observation (index
+    # code, absolute position, the two other robots at any distance), one actor per robot.
     "paper": TrainConfig(
+        env=EnvParams(
+            obs_mode="paper",
+            index_slots=3,
+            num_neighbors=2,
+            sensing_radius=math.inf,
+            observe_neighbor_velocity=False,
+        ),
         num_envs=1,
         total_env_steps=50_000 * 50,
         warmup_env_steps=1_000 * 50,
@@ -267,11 +337,14 @@ PRESETS: dict[str, TrainConfig] = {
         batch_size=2048,
         actor_hidden=(500, 128),
         critic_hidden=(1024, 512, 300),
+        critic="per_robot",
+        share_actor_params=False,
         alpha_init=0.01,
         lr_actor=1e-3,
         lr_critic=1e-3,
         tau=0.005,
         actor_delay=1,
+        eval_cases=("random3",),
         eval_every_chunks=50,
     ),
 }

@@ -1,12 +1,19 @@
-"""Batched evaluation rollouts and the paper's Table III metrics.
+"""Batched evaluation rollouts, the paper's Table III metrics, and the evaluation cases.
 
 A *controller* is any ``controller(key, obs, state) -> action [N, 2]`` for one world (learned
-policies read only ``obs``; ORCA reads the full ``state``: perfect sensing). Rollouts run
-``episode_length`` steps without auto-reset, ``vmap``-ed over scenarios.
+policies read only ``obs``; ORCA reads the full ``state``: perfect sensing). Rollouts run a fixed
+number of steps without auto-reset, ``vmap``-ed over scenes.
+
+Scenes come in two disjoint sets drawn from their own root keys: *validation* scenes
+(``VAL_SEED``) pick checkpoints, seeds and tuned settings; *test* scenes (``EVAL_SEED``) are the
+ones results are reported on. Neither shares a key with training (``PRNGKey(seed + s)``).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
+import zlib
 from collections.abc import Callable
 
 import jax
@@ -15,13 +22,103 @@ from flax import struct
 
 from envs import EnvParams, EnvState, MultiRobotEnv, scenarios
 
-__all__ = ["EVAL_SEED", "Rollout", "episode_metrics", "evaluate", "eval_scenes", "rollout"]
+__all__ = [
+    "CASES",
+    "EVAL_SEED",
+    "VAL_SEED",
+    "EvalCase",
+    "Rollout",
+    "case_params",
+    "case_scenes",
+    "episode_metrics",
+    "eval_scenes",
+    "evaluate",
+    "evaluate_case",
+    "rollout",
+    "summarize",
+]
 
 Controller = Callable[[jax.Array, jax.Array, EnvState], jax.Array]
 
-# Evaluation scenes come from their own root key, disjoint from every training key
-# (training keys are PRNGKey(seed + s) and their splits).
 EVAL_SEED = 20_221_017
+"""Root key of the test scenes (reported results)."""
+VAL_SEED = 31_415_926
+"""Root key of the validation scenes (checkpoint, seed and setting selection)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalCase:
+    """One evaluation setting: a scene family, a team size, an arena and an episode length."""
+
+    scenario: str
+    """``envs.scenarios`` name: ``random`` (scenes drawn per key) or a fixed scene (jittered)."""
+    num_robots: int
+    """Team size."""
+    arena_half_size: float
+    """Arena half-size h (metres)."""
+    episode_length: int
+    """Steps per episode."""
+    jitter: float = 0.0
+    """Fixed scenes: uniform noise (metres) on every start and goal, drawn per episode."""
+
+    @property
+    def density(self) -> float:
+        """Robots per m^2."""
+        return self.num_robots / (2 * self.arena_half_size) ** 2
+
+
+def _fixed(name: str, n: int, steps: int) -> EvalCase:
+    return EvalCase(name, n, scenarios.scenario_arena(name, n)[1], steps, jitter=0.05)
+
+
+_DENSE = math.sqrt(24 / (12 / 9)) / 2  # 24 robots at the density of 12 in the 3 m arena
+CASES: dict[str, EvalCase] = {
+    "random3": EvalCase("random", 3, 1.0, 50),
+    "random6": EvalCase("random", 6, 1.0, 100),
+    "random12": EvalCase("random", 12, 1.5, 100),
+    "random24": EvalCase("random", 24, round(_DENSE, 4), 150),
+    "random100": EvalCase("random", 100, round(math.sqrt(100 / (12 / 9)) / 2, 4), 300),
+    "crossing": _fixed("crossing", 3, 50),
+    "one_sided6": _fixed("one_sided", 6, 100),
+    "bilateral12": _fixed("bilateral", 12, 100),
+    "one_sided24": _fixed("one_sided", 24, 150),
+    "bilateral24": _fixed("bilateral", 24, 150),
+}
+"""The standard cases: held-out random scenes by team size (2 m arena for 3 and 6 robots, 3 m for
+12, the same density for 24 and 100) and the jittered fixed scenes of Fig. 6 and Fig. 7."""
+
+
+def case_params(case: EvalCase, base: EnvParams) -> EnvParams:
+    """``base`` (observation, dynamics, reward) with the case's team, arena and episode length,
+    no padding and no density range."""
+    return base.replace(
+        num_robots=case.num_robots,
+        min_team_size=0,
+        density_min=0.0,
+        density_max=0.0,
+        arena_half_size=case.arena_half_size,
+        episode_length=case.episode_length,
+    )
+
+
+def _case_key(name: str, split: str) -> jax.Array:
+    if split not in ("test", "val"):
+        raise ValueError(f"split must be 'test' or 'val', got {split!r}")
+    root = EVAL_SEED if split == "test" else VAL_SEED
+    return jax.random.fold_in(jax.random.PRNGKey(root), zlib.crc32(name.encode()) % (2**31))
+
+
+def case_scenes(
+    case: EvalCase, num: int, key: jax.Array, safe_distance: float = 0.3
+) -> tuple[jax.Array, jax.Array]:
+    """``num`` scenes ``[num, n, 2]`` of a case drawn from ``key``."""
+    keys = jax.random.split(key, num)
+    fn = scenarios.get(case.scenario)
+    if case.scenario == "random":
+        return jax.vmap(lambda k: fn(k, case.num_robots, case.arena_half_size, safe_distance))(keys)
+    if case.scenario == "crossing":
+        return jax.vmap(lambda k: fn(k, jitter=case.jitter))(keys)
+    return jax.vmap(lambda k: fn(k, case.num_robots, jitter=case.jitter))(keys)
 
 
 @struct.dataclass
@@ -29,6 +126,7 @@ class Rollout:
     pos: jax.Array  # [T+1, N, 2] positions, start included
     vel: jax.Array  # [T+1, N, 2]
     goal: jax.Array  # [N, 2]
+    active: jax.Array  # [N] bool, the slots holding the team
     action: jax.Array  # [T, N, 2]
     reward: jax.Array  # [T, N]
     reached: jax.Array  # [T, N] within goal_radius after step t
@@ -43,10 +141,14 @@ def rollout(
     params: EnvParams,
     key: jax.Array,
     num_steps: int | None = None,
+    active: jax.Array | None = None,
+    arena: float | jax.Array | None = None,
 ) -> Rollout:
-    """One episode of ``num_steps`` (default ``episode_length``) steps from a given scene."""
+    """One episode of ``num_steps`` (default ``episode_length``) steps from a given scene
+    ``[N, 2]`` (``active`` ``[N]``: the slots in play, default all; ``arena``: default
+    ``params.arena_half_size``)."""
     env = MultiRobotEnv()
-    obs, state = env._start(starts, goals, params)
+    obs, state = env.init_state(starts, goals, params, active, arena)
     steps = params.episode_length if num_steps is None else num_steps
 
     def body(carry, k):
@@ -72,6 +174,7 @@ def rollout(
         pos=jnp.concatenate([state.pos[None], pos]),
         vel=jnp.concatenate([state.vel[None], vel]),
         goal=state.goal,
+        active=state.active,
         action=act,
         reward=rew,
         reached=reached,
@@ -81,46 +184,66 @@ def rollout(
 
 
 def episode_metrics(r: Rollout) -> dict[str, jax.Array]:
-    """Table III metrics of one episode (batch with ``vmap``).
+    """Table III metrics of one episode over its active robots (batch with ``vmap``).
 
-    success: every robot within goal_radius at some step; total_time: sum over robots of the
-    steps to first reach (T if never); total_distance: sum over robots of the path length up to
-    the first reach (the whole path if never); collisions: robot-pair-steps in collision;
-    total_reward: summed over robots and steps; min_distance: smallest pairwise distance.
+    success: every robot within goal_radius at some step; reached_fraction: the share of robots
+    that did; total_time: sum over robots of the steps to first reach (T if never);
+    total_distance: sum over robots of the path length up to the first reach (the whole path if
+    never); straight_distance: sum of the start-goal distances; collisions: robot-pair-steps in
+    collision; collision_episode: 1 if any; total_reward: summed over robots and steps;
+    min_distance: smallest pairwise distance.
     """
     t = r.reached.shape[0]
-    ever = r.reached.any(axis=0)  # [N]
+    act = r.active
+    ever = r.reached.any(axis=0) | ~act  # [N]
     first = jnp.where(ever, jnp.argmax(r.reached, axis=0) + 1, t)  # [N] steps to first reach
+    first = jnp.where(act, first, 0)
     seg = jnp.linalg.norm(jnp.diff(r.pos, axis=0), axis=-1)  # [T, N]
-    before = jnp.arange(1, t + 1)[:, None] <= first[None]  # [T, N]
+    before = (jnp.arange(1, t + 1)[:, None] <= first[None]) & act[None]  # [T, N]
     collisions = r.collision_pairs.sum()
+    straight = jnp.linalg.norm(r.goal - r.pos[0], axis=-1)
     return {
         "success": ever.all().astype(jnp.float32),
-        "reached_fraction": ever.mean(),
+        "reached_fraction": jnp.sum(ever & act) / jnp.maximum(act.sum(), 1),
         "total_time": first.sum().astype(jnp.float32),
         "total_distance": jnp.sum(seg * before),
-        "total_reward": r.reward.sum(),
+        "straight_distance": jnp.sum(jnp.where(act, straight, 0.0)),
+        "total_reward": jnp.sum(jnp.where(act[None], r.reward, 0.0)),
         "collisions": collisions.astype(jnp.float32),
         "collision_episode": (collisions > 0).astype(jnp.float32),
         "min_distance": r.min_distance.min(),
     }
 
 
+def summarize(m: dict[str, jax.Array]) -> dict[str, jax.Array]:
+    """Per-episode metrics ``[E]`` -> the episode means (collisions: the total over episodes;
+    min_distance: the smallest)."""
+    out = {k: v.mean() for k, v in m.items()}
+    out["collisions"] = m["collisions"].sum()
+    out["min_distance"] = m["min_distance"].min()
+    return out
+
+
 def eval_scenes(
     params: EnvParams, num: int, scenario: str = "random", key: jax.Array | None = None
 ) -> tuple[jax.Array, jax.Array]:
-    """``num`` held-out scenes ``[num, N, 2]`` (random scenes use the evaluation root key)."""
+    """``num`` scenes ``[num, N, 2]`` for ``params`` (default key: the test root)."""
     key = jax.random.PRNGKey(EVAL_SEED) if key is None else key
-    fn = scenarios.get(scenario)
-    keys = jax.random.split(key, num)
     if scenario == "random":
-        return jax.vmap(
-            lambda k: fn(k, params.num_robots, params.arena_half_size, params.safe_distance)
-        )(keys)
-    starts, goals = fn()
+        case = EvalCase("random", params.num_robots, params.arena_half_size, 1)
+        return case_scenes(case, num, key, params.safe_distance)
+    fn = scenarios.get(scenario)
+    starts, goals = fn() if scenario == "crossing" else fn(None, params.num_robots)
     return jnp.broadcast_to(starts, (num,) + starts.shape), jnp.broadcast_to(
         goals, (num,) + goals.shape
     )
+
+
+def _run(controller, starts, goals, params, key, per_episode):
+    keys = jax.random.split(key, starts.shape[0])
+    rolls = jax.vmap(lambda s, g, k: rollout(controller, s, g, params, k))(starts, goals, keys)
+    m = jax.vmap(episode_metrics)(rolls)
+    return m if per_episode else summarize(m)
 
 
 def evaluate(
@@ -131,15 +254,27 @@ def evaluate(
     key: jax.Array | None = None,
     per_episode: bool = False,
 ) -> dict[str, jax.Array]:
-    """Means of ``episode_metrics`` over ``num_scenarios`` held-out scenes (``per_episode`` keeps
-    the ``[num_scenarios]`` arrays). Jit-compatible; the controller is closed over."""
+    """Means of ``episode_metrics`` over ``num_scenarios`` scenes of ``params``' team and arena
+    (``per_episode`` keeps the ``[num_scenarios]`` arrays). Jit-compatible; the controller is
+    closed over. Default scenes: the test root key."""
     starts, goals = eval_scenes(params, num_scenarios, scenario, key)
-    keys = jax.random.split(jax.random.PRNGKey(EVAL_SEED + 1), num_scenarios)
-    rolls = jax.vmap(lambda s, g, k: rollout(controller, s, g, params, k))(starts, goals, keys)
-    m = jax.vmap(episode_metrics)(rolls)
-    if per_episode:
-        return m
-    out = {k: v.mean() for k, v in m.items()}
-    out["collisions"] = m["collisions"].sum()
-    out["min_distance"] = m["min_distance"].min()
-    return out
+    return _run(controller, starts, goals, params, jax.random.PRNGKey(EVAL_SEED + 1), per_episode)
+
+
+def evaluate_case(
+    controller: Controller,
+    case: EvalCase | str,
+    base: EnvParams,
+    num_scenarios: int,
+    split: str = "test",
+    per_episode: bool = False,
+) -> dict[str, jax.Array]:
+    """``evaluate`` on a case (``CASES`` name or ``EvalCase``) with ``base``'s observation,
+    dynamics and reward; ``split`` ``"test"`` (reporting) or ``"val"`` (selection) scenes."""
+    name = case if isinstance(case, str) else repr(case)
+    case = CASES[case] if isinstance(case, str) else case
+    params = case_params(case, base)
+    key = _case_key(name, split)
+    k_scene, k_run = jax.random.split(key)
+    starts, goals = case_scenes(case, num_scenarios, k_scene, params.safe_distance)
+    return _run(controller, starts, goals, params, k_run, per_episode)

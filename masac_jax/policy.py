@@ -1,8 +1,9 @@
-"""Trained decentralized policies: ``Policy.act``, the shipped policy and loading from runs.
+"""Trained decentralized policies: ``Policy.act``, the shipped policies and loading from runs.
 
-A ``Policy`` holds only actor parameters (small) and the observation options it was trained with.
-Robot i of any team size runs actor ``i mod num_actors`` on its own local observation, so a
-3-robot policy serves 6 or 12 robots unchanged.
+A ``Policy`` holds only actor parameters (small), the actor kind (tanh-Gaussian or deterministic)
+and the world fields it was trained with: the observation fields (what a robot sees) and the
+dynamics fields (what its actions do). Robot i of any team runs actor ``i mod num_actors`` on its
+own local observation, so a policy serves any team size its observation allows.
 """
 
 from __future__ import annotations
@@ -16,19 +17,33 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import EnvParams, EnvState, obs_dim
-from masac_jax.networks import Actor, squashed_gaussian
+from masac_jax.networks import Actors
 
-__all__ = ["Policy", "PRETRAINED_DIR", "load_policy", "load_pretrained"]
+__all__ = [
+    "DYNAMICS_FIELDS",
+    "OBS_FIELDS",
+    "PRETRAINED",
+    "PRETRAINED_DIR",
+    "Policy",
+    "load_policy",
+    "load_pretrained",
+]
 
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
-# EnvParams fields that change what a robot observes; a policy fixes them.
+PRETRAINED = ("masac",)
+"""Learners with a shipped policy (``load_pretrained(name)``)."""
 OBS_FIELDS = (
+    "obs_mode",
     "num_neighbors",
     "index_slots",
     "observe_neighbor_velocity",
     "sensing_radius",
+    "goal_obs_clip",
     "safe_distance",
 )
+"""EnvParams fields that change what a robot observes; a policy fixes them."""
+DYNAMICS_FIELDS = ("dt", "damping", "max_accel", "max_speed")
+"""EnvParams fields that change what an action does; a policy is checked against them."""
 
 
 def _flatten(tree: Any, prefix: str = "") -> dict[str, np.ndarray]:
@@ -55,51 +70,75 @@ def _unflatten(flat: dict[str, np.ndarray]) -> dict:
 class Policy:
     """``act(obs, key=None)`` maps ``[..., n_robots, obs_dim]`` to ``[..., n_robots, 2]``.
 
-    Deterministic (``tanh`` of the mean, Eq. (10) with eps = 0) when ``key`` is None, sampled
-    otherwise. ``obs_params`` are the EnvParams observation fields the policy was trained with.
+    Deterministic (``tanh`` of the mean, Eq. (10) with eps = 0, or of a deterministic actor's
+    output) when ``key`` is None; sampled otherwise (tanh-Gaussian actors only).
+    ``env_fields`` are the EnvParams observation and dynamics fields the policy was trained with.
     """
 
     def __init__(
         self,
         actor_params: Any,
         actor_hidden,
-        obs_params: dict[str, Any],
+        env_fields: dict[str, Any],
+        kind: str = "gaussian",
         log_std_min: float = -5.0,
         log_std_max: float = 2.0,
         info: dict[str, Any] | None = None,
     ):
         self.actor_params = jax.tree.map(jnp.asarray, actor_params)  # leaves [A, ...]
-        self.actor_hidden = tuple(int(w) for w in actor_hidden)
-        self.obs_params = dict(obs_params)
-        self.log_std_min, self.log_std_max = float(log_std_min), float(log_std_max)
-        self.actor = Actor(self.actor_hidden, 2, self.log_std_min, self.log_std_max)
-        self.num_actors = int(jax.tree.leaves(self.actor_params)[0].shape[0])
+        num_actors = int(jax.tree.leaves(self.actor_params)[0].shape[0])
+        self.actors = Actors(kind, actor_hidden, num_actors, log_std_min, log_std_max)
+        self.kind = kind
+        self.actor_hidden = self.actors.hidden
+        self.num_actors = num_actors
+        self.env_fields = dict(env_fields)
+        unknown = set(self.env_fields) - set(OBS_FIELDS) - set(DYNAMICS_FIELDS)
+        if unknown:
+            raise ValueError(f"env_fields has unknown EnvParams fields {sorted(unknown)}")
         self.obs_dim = obs_dim(self.env_params(1))
         self.info = dict(info or {})
 
-    def env_params(self, num_robots: int, **overrides: Any) -> EnvParams:
-        """EnvParams for ``num_robots`` robots producing the observations this policy reads."""
-        return EnvParams(num_robots=num_robots, **{**self.obs_params, **overrides})
+    @property
+    def obs_params(self) -> dict[str, Any]:
+        return {k: v for k, v in self.env_fields.items() if k in OBS_FIELDS}
 
-    def _dist(self, obs: jax.Array):
+    def env_params(self, num_robots: int, **overrides: Any) -> EnvParams:
+        """EnvParams for ``num_robots`` robots with this policy's observation and dynamics.
+
+        ``overrides`` may set any other field (arena, episode length, reward); overriding an
+        observation field or a dynamics field with a value other than the trained one raises
+        ``ValueError`` naming it (the policy would read or act in another world)."""
+        for name, value in overrides.items():
+            if name in self.env_fields and value != self.env_fields[name]:
+                kind = "observation" if name in OBS_FIELDS else "dynamics"
+                raise ValueError(
+                    f"this policy was trained with {name}={self.env_fields[name]!r} ({kind} "
+                    f"field); it cannot run with {name}={value!r}"
+                )
+        return EnvParams(num_robots=num_robots, **{**overrides, **self.env_fields})
+
+    def check_params(self, params: EnvParams) -> None:
+        """``ValueError`` naming the first observation or dynamics field of ``params`` that
+        differs from the policy's."""
+        for name, value in self.env_fields.items():
+            if getattr(params, name) != value:
+                raise ValueError(
+                    f"EnvParams.{name}={getattr(params, name)!r} differs from this policy's "
+                    f"{name}={value!r}"
+                )
+
+    def act(self, obs: jax.Array, key: jax.Array | None = None) -> jax.Array:
         obs = jnp.asarray(obs, jnp.float32)
         if obs.ndim < 2 or obs.shape[-1] != self.obs_dim:
             raise ValueError(
                 f"obs must have shape [..., n_robots, obs_dim={self.obs_dim}], "
                 f"got {list(obs.shape)}"
             )
-        n = obs.shape[-2]
-        idx = jnp.arange(n) % self.num_actors
-        params = jax.tree.map(lambda p: p[idx], self.actor_params)
-        obs_r = jnp.moveaxis(obs, -2, 0)  # [N, ..., d]
-        mean, log_std = jax.vmap(self.actor.apply)(params, obs_r)
-        return jnp.moveaxis(mean, 0, -2), jnp.moveaxis(log_std, 0, -2)
-
-    def act(self, obs: jax.Array, key: jax.Array | None = None) -> jax.Array:
-        mean, log_std = self._dist(obs)
         if key is None:
-            return jnp.tanh(mean)
-        return squashed_gaussian(mean, log_std).sample(seed=key)
+            return self.actors.deterministic(self.actor_params, obs)
+        if self.kind != "gaussian":
+            raise ValueError("a deterministic policy has no sampled actions; pass key=None")
+        return self.actors.sample(self.actor_params, obs, key)[0]
 
     def controller(self, key: jax.Array, obs: jax.Array, state: EnvState) -> jax.Array:
         """Evaluation controller: deterministic action from local observations only."""
@@ -112,10 +151,11 @@ class Policy:
         directory.mkdir(parents=True, exist_ok=True)
         np.savez(directory / "actor_params.npz", **_flatten(self.actor_params))
         meta = {
+            "kind": self.kind,
             "actor_hidden": list(self.actor_hidden),
-            "obs_params": self.obs_params,
-            "log_std_min": self.log_std_min,
-            "log_std_max": self.log_std_max,
+            "env_fields": self.env_fields,
+            "log_std_min": self.actors.log_std_min,
+            "log_std_max": self.actors.log_std_max,
             "num_actors": self.num_actors,
             "obs_dim": self.obs_dim,
             "info": self.info,
@@ -125,41 +165,61 @@ class Policy:
 
     @classmethod
     def load(cls, directory: str | Path) -> Policy:
+        """Reads ``policy.json`` and ``actor_params.npz``; a missing, corrupt or truncated file
+        raises ``ValueError`` (``FileNotFoundError`` if absent) naming it."""
         directory = Path(directory)
-        if not (directory / "policy.json").exists():
-            raise FileNotFoundError(f"no policy.json in {directory}")
-        meta = json.loads((directory / "policy.json").read_text())
-        with np.load(directory / "actor_params.npz") as f:
-            params = _unflatten({k: f[k] for k in f.files})
-        return cls(
-            params,
-            meta["actor_hidden"],
-            meta["obs_params"],
-            meta["log_std_min"],
-            meta["log_std_max"],
-            meta.get("info"),
-        )
+        meta_path, params_path = directory / "policy.json", directory / "actor_params.npz"
+        for path in (meta_path, params_path):
+            if not path.exists():
+                raise FileNotFoundError(f"no {path.name} in {directory}")
+        try:
+            meta = json.loads(meta_path.read_text())
+            if "env_fields" in meta:
+                fields = meta["env_fields"]
+            else:  # policies saved before the relative observation: Eq. (11)'s layout
+                fields = {"obs_mode": "paper", **meta["obs_params"]}
+            hidden, kind = meta["actor_hidden"], meta.get("kind", "gaussian")
+            std = (meta["log_std_min"], meta["log_std_max"])
+        except (ValueError, KeyError, TypeError) as err:
+            raise ValueError(f"{meta_path} is not a valid policy file: {err!r}") from None
+        try:
+            with np.load(params_path) as f:
+                params = _unflatten({k: f[k] for k in f.files})
+        except Exception as err:  # zipfile/pickle/OS errors of a truncated or corrupt file
+            raise ValueError(f"{params_path} is corrupt or truncated: {err!r}") from None
+        policy = cls(params, hidden, fields, kind, *std, info=meta.get("info"))
+        if "obs_dim" in meta and meta["obs_dim"] != policy.obs_dim:
+            raise ValueError(
+                f"{meta_path}: obs_dim {meta['obs_dim']} does not match its fields "
+                f"({policy.obs_dim})"
+            )
+        return policy
 
     @classmethod
-    def from_config(cls, actor_params: Any, config: Any, info: dict | None = None) -> Policy:
-        obs_params = {f: getattr(config.env, f) for f in OBS_FIELDS}
+    def from_config(
+        cls, actor_params: Any, config: Any, kind: str, info: dict | None = None
+    ) -> Policy:
+        fields = {f: getattr(config.env, f) for f in OBS_FIELDS + DYNAMICS_FIELDS}
         return cls(
             actor_params,
             config.actor_hidden,
-            obs_params,
+            fields,
+            kind,
             config.log_std_min,
             config.log_std_max,
             info,
         )
 
 
-def load_pretrained() -> Policy:
-    """The policy shipped with the package (trained with the ``cpu`` preset; see its eval.json)."""
-    return Policy.load(PRETRAINED_DIR)
+def load_pretrained(name: str = "masac") -> Policy:
+    """The policy shipped with the package for learner ``name`` (see its ``eval.json``)."""
+    if name not in PRETRAINED:
+        raise ValueError(f"no shipped policy {name!r}; shipped: {list(PRETRAINED)}")
+    return Policy.load(PRETRAINED_DIR if name == "masac" else PRETRAINED_DIR / name)
 
 
 def load_policy(run_dir: str | Path, seed: int | None = None, step: int | None = None) -> Policy:
-    """The actor of ``seed`` (default: the best by evaluation) from a training run directory.
+    """The actor of ``seed`` (default: the best by validation) from a training run directory.
 
     Restores the newest readable checkpoint (or ``step``) of ``run_dir/checkpoints``.
     """
@@ -194,5 +254,5 @@ def load_policy(run_dir: str | Path, seed: int | None = None, step: int | None =
         raise FileNotFoundError(f"no readable checkpoint in {run_dir / 'checkpoints'}")
     s, state = restored
     actor = jax.tree.map(lambda x: x[seed], trainer.algorithm.actor_params(state.algo))
-    info = {"run_dir": str(run_dir), "seed": seed, "chunk": s}
-    return Policy.from_config(actor, config, info)
+    info = {"run_dir": str(run_dir), "seed": seed, "chunk": s, "algorithm": config.algorithm}
+    return Policy.from_config(actor, config, trainer.algorithm.actors.kind, info)

@@ -17,10 +17,10 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs import EnvState, MultiRobotEnv
-from masac_jax.algorithm import Algorithm, make_masac
+from masac_jax.algos import Algorithm, make_algorithm
 from masac_jax.buffer import BufferState, Transition, buffer_add, buffer_init, buffer_sample
 from masac_jax.config import HParams, TrainConfig
-from masac_jax.evaluate import evaluate
+from masac_jax.evaluate import evaluate_case
 
 __all__ = ["TrainState", "Trainer", "make_train"]
 
@@ -53,27 +53,31 @@ class Trainer(NamedTuple):
 
 def make_train(
     config: TrainConfig,
-    make_algorithm: Callable[[TrainConfig, int, int], Algorithm] = make_masac,
+    make: Callable[[TrainConfig], Algorithm] = make_algorithm,
 ) -> Trainer:
     """Builds the pure training functions for ``config`` (validated here, before any tracing)."""
     config.validate()
     env = MultiRobotEnv()
     p = config.env
     n, e = config.num_robots, config.num_envs
-    algo = make_algorithm(config, env.obs_dim(p), env.global_state_dim(p))
-    gstate = jax.vmap(env.global_state, (0, None))
+    algo = make(config)
 
     def init(key: jax.Array, hp: HParams) -> TrainState:
         k_algo, k_env, k_run = jax.random.split(key, 3)
         obs, env_state = env.reset_batch(k_env, hp.env, e)
+        z = jnp.zeros((n, 2))
         example = Transition(
-            gstate=jnp.zeros((env.global_state_dim(p),)),
             obs=obs[0],
-            action=jnp.zeros((n, 2)),
+            action=z,
             reward=jnp.zeros((n,)),
-            next_gstate=jnp.zeros((env.global_state_dim(p),)),
             next_obs=obs[0],
             terminated=jnp.zeros((), bool),
+            pos=z,
+            vel=z,
+            next_pos=z,
+            next_vel=z,
+            goal=z,
+            active=jnp.zeros((n,), bool),
         )
         return TrainState(
             algo=algo.init(k_algo, hp),
@@ -92,18 +96,23 @@ def make_train(
         pe = hp.env
         key, k_act, k_env = jax.random.split(ts.key, 3)
         if learn:
-            action = algo.explore(ts.algo, ts.obs, k_act)
+            action = algo.explore(ts.algo, ts.obs, k_act, ts.env_steps)
         else:
             action = jax.random.uniform(k_act, (e, n, 2), minval=-1.0, maxval=1.0)
         obs, env_state, reward, term, trunc, info = env.step_batch(k_env, ts.env_state, action, pe)
+        final = info["final_state"]  # the step's result, before any auto-reset
         tr = Transition(
-            gstate=gstate(ts.env_state, pe),
             obs=ts.obs,
             action=action,
             reward=reward,
-            next_gstate=gstate(info["final_state"], pe),
             next_obs=info["final_obs"],
             terminated=term,
+            pos=ts.env_state.pos,
+            vel=ts.env_state.vel,
+            next_pos=final.pos,
+            next_vel=final.vel,
+            goal=ts.env_state.goal,
+            active=ts.env_state.active,
         )
         done = term | trunc
         ep_return = ts.ep_return + reward.sum(-1)
@@ -112,7 +121,7 @@ def make_train(
         stats = {
             "episodes": done.sum(),
             "return": jnp.sum(jnp.where(done, ep_return, 0.0)),
-            "success": jnp.sum(done & ep_reached.all(-1)),
+            "success": jnp.sum(done & (ep_reached | ~final.active).all(-1)),
             "collision_episodes": jnp.sum(done & ep_collided),
         }
         ts = ts.replace(
@@ -165,13 +174,12 @@ def make_train(
         episodes = jnp.maximum(stats["episodes"], 1)
         metrics = {
             "env_steps": ts.env_steps,
-            "updates": ts.algo.updates,
+            "updates": algo.updates(ts.algo),
             "episodes": stats["episodes"],
             "return": stats["return"] / episodes,
             "success": stats["success"] / episodes,
             "collision_episodes": stats["collision_episodes"] / episodes,
-            "alpha": m["alpha"][-1],
-            **{k: v.mean(0) for k, v in m.items() if k != "alpha"},
+            **{k: v.mean(0) for k, v in m.items()},
         }
         return ts, metrics
 
@@ -180,7 +188,20 @@ def make_train(
         return jax.lax.scan(lambda c, _: chunk(c, hp), ts, None, length=config.num_chunks)
 
     def evaluate_state(ts: TrainState) -> dict[str, jax.Array]:
+        """Validation metrics: each of ``config.eval_cases`` (keys ``case/metric``), their means
+        (plain metric names) and ``score``, the mean of success minus collision share."""
         actor = algo.actor_params(ts.algo)
-        return evaluate(lambda k, obs, s: algo.deterministic(actor, obs), p, config.eval_episodes)
+        controller = lambda k, obs, s: algo.actors.deterministic(actor, obs)
+        out: dict[str, jax.Array] = {}
+        per_case = [
+            evaluate_case(controller, c, p, config.eval_episodes, split="val")
+            for c in config.eval_cases
+        ]
+        for name, m in zip(config.eval_cases, per_case, strict=True):
+            out.update({f"{name}/{k}": v for k, v in m.items()})
+        for k in per_case[0]:
+            out[k] = jnp.mean(jnp.stack([m[k] for m in per_case]))
+        out["score"] = out["success"] - out["collision_episode"]
+        return out
 
     return Trainer(config, algo, init, warmup, chunk, train, evaluate_state)

@@ -1,0 +1,23 @@
+"""The learners the trainer drives, one module each, behind a small registry."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from masac_jax.algos.common import Algorithm
+from masac_jax.algos.masac import make_masac
+from masac_jax.config import ALGORITHM_NAMES, TrainConfig
+
+__all__ = ["ALGORITHMS", "Algorithm", "make_algorithm"]
+
+ALGORITHMS: dict[str, Callable[[TrainConfig], Algorithm]] = {
+    "masac": make_masac,
+}
+assert tuple(ALGORITHMS) == ALGORITHM_NAMES
+
+
+def make_algorithm(config: TrainConfig) -> Algorithm:
+    """The learner ``config.algorithm`` names (an unknown name lists the valid ones)."""
+    if config.algorithm not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm {config.algorithm!r}; valid: {sorted(ALGORITHMS)}")
+    return ALGORITHMS[config.algorithm](config)

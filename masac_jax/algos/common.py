@@ -1,0 +1,98 @@
+"""Pieces every learner shares: the algorithm interface, optimizer steps, Polyak averaging and
+masked means over the active robot slots."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from masac_jax.buffer import Transition
+from masac_jax.config import HParams, TrainConfig
+from masac_jax.networks import Actors, Critics
+
+__all__ = [
+    "Algorithm",
+    "adam",
+    "make_actors",
+    "make_critics",
+    "masked_mean",
+    "per_slot_mean",
+    "polyak",
+    "sgd_step",
+]
+
+
+class Algorithm(NamedTuple):
+    """A CTDE learner as the trainer drives it; every function is pure.
+
+    ``init(key, hp) -> state``; ``explore(state, obs [..., N, d], key, env_steps) -> actions``
+    (behaviour actions, e.g. sampled or noisy); ``update(state, batch, key, hp) -> (state,
+    metrics)`` (one gradient step on a mini-batch; metrics are scalars or per-slot ``[N]``
+    arrays, all logged); ``actor_params(state)`` (what a ``Policy`` keeps); ``updates(state)``
+    (gradient steps taken); ``actors`` (the actor network, for ``deterministic`` evaluation
+    actions and for saving the policy)."""
+
+    name: str
+    init: Callable[[jax.Array, HParams], Any]
+    explore: Callable[[Any, jax.Array, jax.Array, jax.Array], jax.Array]
+    update: Callable[[Any, Transition, jax.Array, HParams], tuple[Any, dict[str, jax.Array]]]
+    actor_params: Callable[[Any], Any]
+    updates: Callable[[Any], jax.Array]
+    actors: Actors
+
+
+def make_actors(config: TrainConfig, kind: str) -> Actors:
+    return Actors(
+        kind,
+        config.actor_hidden,
+        1 if config.share_actor_params else config.num_robots,
+        config.log_std_min,
+        config.log_std_max,
+    )
+
+
+def make_critics(config: TrainConfig, heads: int) -> Critics:
+    return Critics(
+        config.critic,
+        config.critic_hidden,
+        config.num_robots,
+        heads=heads,
+        knn=config.critic_neighbors,
+        attention_heads=config.attention_heads,
+        embed=config.critic_embed,
+        global_velocities=config.env.global_state_velocities,
+    )
+
+
+def adam(grad_clip: float) -> optax.GradientTransformation:
+    """Adam's direction (optionally after a global-norm clip); the traced step size is applied
+    by ``sgd_step`` so that learning rates can be ``vmap``-ed."""
+    parts = [optax.clip_by_global_norm(grad_clip)] if grad_clip > 0 else []
+    return optax.chain(*parts, optax.scale_by_adam())
+
+
+def sgd_step(tx, grads, opt_state, params, lr):
+    updates, opt_state = tx.update(grads, opt_state, params)
+    params = jax.tree.map(lambda p, u: p - lr * u, params, updates)
+    return params, opt_state
+
+
+def polyak(new: Any, target: Any, tau: float) -> Any:
+    """``target <- tau new + (1 - tau) target``."""
+    return optax.incremental_update(new, target, tau)
+
+
+def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean of ``x`` over the entries where ``mask`` is set (0 if none)."""
+    m = mask.astype(x.dtype)
+    return jnp.sum(x * m) / jnp.maximum(m.sum(), 1.0)
+
+
+def per_slot_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
+    """``[B, N]`` -> ``[N]``: each slot's mean over the batch rows where it is active."""
+    m = mask.astype(x.dtype)
+    return jnp.sum(x * m, 0) / jnp.maximum(m.sum(0), 1.0)
