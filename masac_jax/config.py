@@ -27,7 +27,7 @@ __all__ = [
     "config_to_dict",
 ]
 
-ALGORITHM_NAMES = ("masac",)
+ALGORITHM_NAMES = ("masac", "maddpg", "matd3", "maac")
 """Learners ``masac_jax.algos`` provides (``TrainConfig.algorithm``)."""
 
 
@@ -98,7 +98,25 @@ class TrainConfig:
     share_actor_params: bool = True
     """One actor network for all robots (any team size) instead of one per robot slot."""
     actor_delay: int = 1
-    """Actor and temperature update every ``actor_delay`` critic updates (paper: 1)."""
+    """MASAC: actor and temperature update every ``actor_delay`` critic updates (paper: 1)."""
+    explore_noise: float = 0.3
+    """MADDPG, MATD3: std of the Gaussian noise added to the deterministic action (then clipped
+    to [-1, 1]) at the start of learning; it decays linearly to ``explore_noise_final`` over the
+    training budget (our choice; MATD3's paper uses 0.1 throughout)."""
+    explore_noise_final: float = 0.05
+    """MADDPG, MATD3: exploration noise std at the end of the budget."""
+    target_noise: float = 0.2
+    """MATD3: std of the smoothing noise on the target actions (TD3's 0.2)."""
+    target_noise_clip: float = 0.5
+    """MATD3: the smoothing noise is clipped to ``+-target_noise_clip`` (TD3's 0.5)."""
+    policy_delay: int = 2
+    """MATD3: actors and all targets update every ``policy_delay`` critic updates (TD3's 2)."""
+    maac_action_samples: int = 8
+    """MAAC: own actions sampled to estimate the counterfactual baseline
+    ``b_i = E_{a_i ~ pi_i} Q_i(o, (a_i, a_-i))`` (an expectation over the discrete actions in the
+    original; sampled here for continuous actions)."""
+    maac_policy_grad_clip: float = 0.5
+    """MAAC: global-norm clip of the actor gradient (the authors' 0.5)."""
     tau: float = 0.005
     """Polyak rate of the target critics (paper: 0.005)."""
     target_entropy: float | None = None
@@ -236,10 +254,15 @@ class TrainConfig:
             )
         if self.algorithm == "maac" and self.critic != "attention":
             raise ValueError("TrainConfig.critic must be 'attention' for algorithm='maac'")
-        for name in ("critic_neighbors", "critic_embed", "attention_heads"):
+        for name in ("critic_neighbors", "critic_embed", "attention_heads", "policy_delay"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"TrainConfig.{name} must be an int >= 1, got {value!r}")
+        if not isinstance(self.maac_action_samples, int) or self.maac_action_samples < 2:
+            raise ValueError(
+                f"TrainConfig.maac_action_samples must be an int >= 2, "
+                f"got {self.maac_action_samples!r}"
+            )
         if self.critic_embed % self.attention_heads:
             raise ValueError(
                 f"TrainConfig.critic_embed={self.critic_embed} must be a multiple of "
@@ -259,6 +282,11 @@ class TrainConfig:
             "gamma": (0 <= self.gamma < 1, "in [0, 1)"),
             "reward_scale": (self.reward_scale > 0, "> 0"),
             "grad_clip": (self.grad_clip >= 0, ">= 0"),
+            "explore_noise": (self.explore_noise >= 0, ">= 0"),
+            "explore_noise_final": (self.explore_noise_final >= 0, ">= 0"),
+            "target_noise": (self.target_noise >= 0, ">= 0"),
+            "target_noise_clip": (self.target_noise_clip >= 0, ">= 0"),
+            "maac_policy_grad_clip": (self.maac_policy_grad_clip >= 0, ">= 0"),
             "log_std_max": (self.log_std_max > self.log_std_min, "> log_std_min"),
         }
         for name, (ok, want) in checks.items():

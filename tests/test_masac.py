@@ -1,4 +1,4 @@
-"""MASAC learner and trainer: losses, shapes, determinism, compile count, vmapped hparams."""
+"""MASAC learner, critics and trainer: losses, masks, shapes, determinism, compile count, vmap."""
 
 from __future__ import annotations
 
@@ -10,10 +10,12 @@ import numpy as np
 import pytest
 
 from envs import EnvParams, MultiRobotEnv
-from masac_jax.algorithm import make_masac
+from masac_jax.algos import ALGORITHMS, make_algorithm
+from masac_jax.algos.masac import make_losses
 from masac_jax.buffer import Transition, buffer_add, buffer_init, buffer_sample
 from masac_jax.config import PRESETS, TrainConfig, config_from_dict, config_to_dict
-from masac_jax.losses import make_losses
+from masac_jax.evaluate import CASES, evaluate_case
+from masac_jax.networks import CriticInput
 from masac_jax.train import make_train
 
 TINY = TrainConfig(
@@ -25,19 +27,65 @@ TINY = TrainConfig(
     batch_size=32,
     actor_hidden=(16,),
     critic_hidden=(16, 16),
+    critic_embed=8,
+    attention_heads=2,
     eval_episodes=4,
+    eval_cases=("random3",),
 )
+# Padded: teams of 2..5 robots in 5 slots, arenas sized by density.
+MIXED = dataclasses.replace(
+    TINY,
+    env=EnvParams(
+        num_robots=5, min_team_size=2, density_min=0.75, density_max=1.5, episode_length=10
+    ),
+    eval_cases=("random3", "random6"),
+)
+LOCAL = ("knn", "deepsets", "attention")
 
 
-def _batch(key, config=TINY, b=8):
+def _batch(key, config=TINY, b=8) -> Transition:
+    """One transition per world of ``b`` fresh worlds stepped with random actions."""
+    return _batch_jit(key, config.env, b)
+
+
+def _transition(key, p: EnvParams, b: int) -> Transition:
     env = MultiRobotEnv()
-    p = config.env
-    ks = jax.random.split(key, 4)
+    ks = jax.random.split(key, 3)
     obs, st = env.reset_batch(ks[0], p, b)
     a = jax.random.uniform(ks[1], (b, p.num_robots, 2), minval=-1, maxval=1)
-    obs2, st2, r, te, tr, info = env.step_batch(ks[2], st, a, p)
-    gs = jax.vmap(env.global_state, (0, None))
-    return Transition(gs(st, p), obs, a, r, gs(st2, p), obs2, te)
+    _, _, r, te, _, info = env.step_batch(ks[2], st, a, p)
+    fin = info["final_state"]
+    return Transition(
+        obs=obs,
+        action=a,
+        reward=r,
+        next_obs=info["final_obs"],
+        terminated=te,
+        pos=st.pos,
+        vel=st.vel,
+        next_pos=fin.pos,
+        next_vel=fin.vel,
+        goal=st.goal,
+        active=st.active,
+    )
+
+
+_batch_jit = jax.jit(_transition, static_argnums=(2,))
+
+
+def _algo(config):
+    algo = make_algorithm(config)
+    return algo, algo.init(jax.random.PRNGKey(0), config.default_hparams())
+
+
+def _critics(config):
+    from masac_jax.algos.common import make_critics
+
+    return make_critics(config, heads=2)
+
+
+def _allclose(a, b, atol=1e-6) -> bool:
+    return all(jax.tree.leaves(jax.tree.map(lambda x, y: np.allclose(x, y, atol=atol), a, b)))
 
 
 def test_presets_paper_matches_table_ii():
@@ -54,7 +102,29 @@ def test_presets_paper_matches_table_ii():
     assert (p.steps_per_iter, p.updates_per_iter, p.actor_delay) == (50, 50, 1)
     assert p.actor_hidden == (500, 128) and p.critic_hidden == (1024, 512, 300)
     assert p.entropy_target == -2.0
-    assert p.env == EnvParams()  # the paper's reward and observation
+    # the paper's reward and its Eq. (11) reading of the observation
+    e = p.env
+    assert (e.goal_reward, e.collision_penalty, e.margin_penalty, e.margin_slope) == (
+        1.0,
+        -0.35,
+        -0.35,
+        0.05,
+    )
+    assert (e.obs_mode, e.index_slots, e.num_neighbors, e.sensing_radius) == (
+        "paper",
+        3,
+        2,
+        float("inf"),
+    )
+    assert p.critic == "per_robot" and not p.share_actor_params
+
+
+def test_default_preset_is_mixed_team_and_local():
+    p = PRESETS["cpu"]
+    lo, hi = p.env.team_range
+    assert lo < hi and p.env.density_max > 0
+    assert p.critic in LOCAL and p.share_actor_params
+    assert np.isfinite(p.env.sensing_radius)
 
 
 def test_config_roundtrip_and_validation():
@@ -64,90 +134,184 @@ def test_config_roundtrip_and_validation():
         "batch_size": 0,
         "tau": 1.5,
         "gamma": 1.0,
-        "critic_mode": "joint",
+        "critic": "joint",
         "actor_hidden": (),
         "alpha_init": 0.0,
+        "algorithm": "ppo",
+        "eval_cases": ("random7",),
+        "critic_neighbors": 0,
     }
     for name, value in bad.items():
         with pytest.raises(ValueError, match=name):
             make_train(dataclasses.replace(TINY, **{name: value}))
     with pytest.raises(ValueError, match="num_robots"):
         make_train(dataclasses.replace(TINY, env=EnvParams(num_robots=0)))
+    # a global critic cannot serve a team-size range
+    with pytest.raises(ValueError, match="critic='per_robot'.*team-size range"):
+        make_train(dataclasses.replace(MIXED, critic="per_robot"))
+    with pytest.raises(ValueError, match="unknown algorithm 'ppo'.*masac"):
+        make_algorithm(dataclasses.replace(TINY, algorithm="ppo"))
+    assert set(ALGORITHMS) >= {"masac"}
 
 
-def test_buffer_ring_and_sampling():
-    example = Transition(
-        jnp.zeros(3),
-        jnp.zeros((2, 4)),
-        jnp.zeros((2, 2)),
-        jnp.zeros(2),
-        jnp.zeros(3),
-        jnp.zeros((2, 4)),
-        jnp.zeros((), bool),
-    )
+def test_buffer_ring_wraps_and_samples_only_filled_rows():
+    example = jax.tree.map(lambda x: x[0], _batch(jax.random.PRNGKey(0), b=2))
     buf = buffer_init(example, 6)
-    for i in range(4):  # 4 writes of 2 -> wraps once
-        batch = jax.tree.map(lambda x, i=i: jnp.full((2,) + x.shape, i, x.dtype), example)
-        buf = buffer_add(buf, batch)
+    fill = lambda i: jax.tree.map(lambda x: jnp.full((2,) + x.shape, i, x.dtype), example)
+    buf = buffer_add(buf, fill(1))  # partly filled: 2 of 6 rows
+    s = buffer_sample(buf, jax.random.PRNGKey(0), 256)
+    assert int(buf.size) == 2 and set(np.unique(s.reward).tolist()) == {1.0}
+    for i in (2, 3, 4):  # 4 writes of 2 rows -> wraps once
+        buf = buffer_add(buf, fill(i))
     assert int(buf.size) == 6 and int(buf.ptr) == 2
-    assert buf.data.reward[:, 0].tolist() == [3, 3, 1, 1, 2, 2]
-    s = buffer_sample(buf, jax.random.PRNGKey(0), 64)
-    assert set(np.unique(s.reward).tolist()) <= {1.0, 2.0, 3.0}
+    assert buf.data.reward[:, 0].tolist() == [4, 4, 2, 2, 3, 3]
+    s = buffer_sample(buf, jax.random.PRNGKey(0), 256)
+    assert set(np.unique(s.reward).tolist()) == {2.0, 3.0, 4.0}
 
 
-@pytest.mark.parametrize("mode", ["per_robot", "ego", "team"])
-def test_critic_target_bootstraps_truncation_not_termination(mode):
-    cfg = dataclasses.replace(TINY, critic_mode=mode)
-    env = MultiRobotEnv()
-    algo = make_masac(cfg, env.obs_dim(cfg.env), env.global_state_dim(cfg.env))
-    st = algo.init(jax.random.PRNGKey(0), cfg.default_hparams())
-    critic_loss, _, _ = make_losses(algo.network, mode, -2.0)
+@pytest.mark.parametrize("critic", LOCAL + ("per_robot", "team"))
+def test_critic_target_bootstraps_truncation_not_termination(critic):
+    cfg = dataclasses.replace(TINY, critic=critic)
+    algo, st = _algo(cfg)
+    critic_loss, _, _ = make_losses(algo.actors, _critics(cfg), -2.0)
     batch = _batch(jax.random.PRNGKey(1))
     other_target = jax.tree.map(lambda x: x + 0.5, st.target_critic_params)
     hp = cfg.default_hparams()
-    args = (st.actor_params, st.log_alpha)
 
     def loss(target, terminated):
         b = batch.replace(terminated=jnp.full_like(batch.terminated, terminated))
-        return critic_loss(st.critic_params, target, *args, b, jax.random.PRNGKey(2), hp)[0]
+        return critic_loss(
+            st.critic_params, target, st.actor_params, st.log_alpha, b, jax.random.PRNGKey(2), hp
+        )[0]
 
     # A true terminal ignores the next state's value; a truncation (terminated False) uses it.
     assert jnp.allclose(loss(st.target_critic_params, True), loss(other_target, True))
     assert not jnp.allclose(loss(st.target_critic_params, False), loss(other_target, False))
 
 
-@pytest.mark.parametrize("mode", ["per_robot", "ego"])
-def test_actor_loss_replaces_only_own_action(mode):
-    """Robot i's actor gradient must not depend on its own stored action (it is replaced)."""
-    cfg = dataclasses.replace(TINY, critic_mode=mode)
-    env = MultiRobotEnv()
-    algo = make_masac(cfg, env.obs_dim(cfg.env), env.global_state_dim(cfg.env))
-    st = algo.init(jax.random.PRNGKey(0), cfg.default_hparams())
-    _, actor_loss, _ = make_losses(algo.network, mode, -2.0)
+@pytest.mark.parametrize("critic", LOCAL + ("per_robot",))
+def test_actor_loss_replaces_only_own_action(critic):
+    """Robot i's term of the actor loss must not depend on its own stored action (Eq. (9)
+    replaces it with the fresh one), but does depend on the others' stored actions."""
+    cfg = dataclasses.replace(TINY, critic=critic)
+    algo, st = _algo(cfg)
+    critics = _critics(cfg)
     batch = _batch(jax.random.PRNGKey(1))
-    key = jax.random.PRNGKey(3)
+    fresh = jax.random.uniform(jax.random.PRNGKey(3), batch.action.shape, minval=-1, maxval=1)
+    inp = batch.critic_input()
 
-    def grad_of_actor(i, action):
-        g = jax.grad(
-            lambda p: actor_loss(
-                p, st.critic_params, st.log_alpha, batch.replace(action=action), key
-            )[0]
-        )(st.actor_params)
-        return jax.tree.map(lambda x: x[i], g)
+    def q_own(stored):
+        return jax.jit(critics.q_own)(st.critic_params, inp, stored, fresh)  # [2, B, N]
 
     moved = batch.action.at[:, 0].set(-batch.action[:, 0])
-    same = jax.tree.map(
-        lambda a, b: jnp.allclose(a, b, atol=1e-6),
-        grad_of_actor(0, batch.action),
-        grad_of_actor(0, moved),
+    q0, q1 = q_own(batch.action), q_own(moved)
+    np.testing.assert_allclose(q0[..., 0], q1[..., 0], atol=1e-6)
+    assert not np.allclose(q0[..., 1:], q1[..., 1:], atol=1e-6)
+    # and q_own with fresh == stored is the plain Q of the joint action
+    np.testing.assert_allclose(
+        jax.jit(critics.q_own)(st.critic_params, inp, batch.action, batch.action),
+        jax.jit(critics.q)(st.critic_params, inp, batch.action),
+        atol=1e-5,
     )
-    assert all(jax.tree.leaves(same))
-    diff = jax.tree.map(
-        lambda a, b: jnp.allclose(a, b, atol=1e-6),
-        grad_of_actor(1, batch.action),
-        grad_of_actor(1, moved),
+
+
+@pytest.mark.parametrize("critic", LOCAL)
+def test_masked_slot_never_changes_actor_or_critic_output(critic):
+    """Whatever an inactive slot holds (state, observation, action), the active robots' actions
+    and Q values are unchanged."""
+    cfg = dataclasses.replace(MIXED, critic=critic)
+    algo, st = _algo(cfg)
+    critics = _critics(cfg)
+    b = _batch(jax.random.PRNGKey(4), cfg, b=16)
+    act = b.active.at[:, -2:].set(False).at[:, :2].set(True)  # slots 3, 4 inactive everywhere
+    b = b.replace(active=act)
+    inp = b.critic_input()
+    noise = lambda k, x: x + jax.random.normal(k, x.shape) * 3.0
+    ks = jax.random.split(jax.random.PRNGKey(5), 4)
+    m = ~act[..., None]
+    garbage = CriticInput(
+        obs=jnp.where(m, noise(ks[0], inp.obs), inp.obs),
+        pos=jnp.where(m, noise(ks[1], inp.pos), inp.pos),
+        vel=jnp.where(m, noise(ks[2], inp.vel), inp.vel),
+        goal=inp.goal,
+        active=act,
     )
-    assert not all(jax.tree.leaves(diff))
+    action2 = jnp.where(m, noise(ks[3], b.action), b.action)
+    q = jax.jit(critics.q)(st.critic_params, inp, b.action)
+    q2 = jax.jit(critics.q)(st.critic_params, garbage, action2)
+    keep = np.broadcast_to(np.asarray(act), q.shape)
+    np.testing.assert_allclose(np.asarray(q)[keep], np.asarray(q2)[keep], atol=1e-5)
+    a1 = jax.jit(algo.actors.deterministic)(st.actor_params, inp.obs)
+    a2 = jax.jit(algo.actors.deterministic)(st.actor_params, garbage.obs)
+    np.testing.assert_allclose(a1[act], a2[act], atol=1e-6)
+
+
+@pytest.mark.parametrize("critic", LOCAL)
+def test_local_critic_follows_a_swap_of_two_robots(critic):
+    """Swapping the slots of two robots swaps their Q values (a transposition, not a cyclic
+    relabelling)."""
+    cfg = dataclasses.replace(TINY, critic=critic)
+    _, st = _algo(cfg)
+    critics = _critics(cfg)
+    b = _batch(jax.random.PRNGKey(1))
+    perm = jnp.array([1, 0, 2])
+    sw = lambda x: x[:, perm]
+    inp = b.critic_input()
+    inp_p = CriticInput(*(sw(x) for x in inp))
+    q = jax.jit(critics.q)(st.critic_params, inp, b.action)
+    qp = jax.jit(critics.q)(st.critic_params, inp_p, sw(b.action))
+    np.testing.assert_allclose(qp, q[..., perm], atol=1e-5)
+    assert not np.allclose(q[..., 0], q[..., 1], atol=1e-4)  # the two robots do differ
+
+
+def test_attention_weights_sum_to_one_over_active_others():
+    cfg = dataclasses.replace(MIXED, critic="attention")
+    _, st = _algo(cfg)
+    critics = _critics(cfg)
+    b = _batch(jax.random.PRNGKey(6), cfg, b=16)
+    w = jax.jit(critics.attention_weights)(st.critic_params, b.critic_input(), b.action)
+    w = np.asarray(w)  # [2, B, H, N, N]
+    act = np.asarray(b.active)
+    others = act[:, None, :, None] & act[:, None, None, :] & ~np.eye(act.shape[1], dtype=bool)
+    assert np.all(w[:, ~np.broadcast_to(others, w.shape[1:])] == 0)
+    rows = w.sum(-1)  # [2, B, H, N]
+    has = (act.sum(-1)[:, None, None] > 1) & act[:, None, :]
+    np.testing.assert_allclose(rows[:, np.broadcast_to(has, rows.shape[1:])], 1.0, atol=1e-5)
+
+
+def test_temperature_moves_towards_target_entropy():
+    """Eq. (14): entropy above the target lowers alpha, below it raises alpha."""
+    cfg = TINY
+    algo, st = _algo(cfg)
+    _, _, alpha_loss = make_losses(algo.actors, _critics(cfg), -2.0)
+    active = jnp.ones((8, 3), bool)
+    grad = jax.jit(lambda logp: jax.grad(lambda la: alpha_loss(la, logp, active)[0])(st.log_alpha))
+    # log pi = 0 -> entropy 0 > -2: gradient on log alpha positive, so descent lowers alpha
+    assert np.all(np.asarray(grad(jnp.zeros((8, 3)))) > 0)
+    assert np.all(np.asarray(grad(jnp.full((8, 3), 5.0))) < 0)  # entropy -5 < -2: raise alpha
+    # a slot that is never active gets no gradient
+    g = jax.grad(lambda la: alpha_loss(la, jnp.zeros((8, 3)), active.at[:, 2].set(False))[0])(
+        st.log_alpha
+    )
+    assert float(g[2]) == 0.0
+
+
+def test_update_polyak_averages_targets_and_delays_the_actor():
+    cfg = dataclasses.replace(TINY, tau=0.25, actor_delay=3)
+    algo, st = _algo(cfg)
+    batch = _batch(jax.random.PRNGKey(1))
+    hp = cfg.default_hparams()
+    upd = jax.jit(algo.update)
+    actor_changes = 0
+    for i in range(6):
+        new, _ = upd(st, batch, jax.random.PRNGKey(10 + i), hp)
+        want = jax.tree.map(
+            lambda c, t: 0.25 * c + 0.75 * t, new.critic_params, st.target_critic_params
+        )
+        assert _allclose(new.target_critic_params, want, atol=1e-6)
+        actor_changes += not _allclose(new.actor_params, st.actor_params, atol=0)
+        st = new
+    assert actor_changes == 2 and int(st.updates) == 6  # updates 0 and 3 of 6
 
 
 @pytest.fixture(scope="module")
@@ -169,15 +333,40 @@ def test_train_shapes_finite_and_deterministic(tiny_run):
         assert np.all(np.isfinite(leaf))
     assert int(s1.env_steps) == TINY.warmup_iters * 4 + TINY.num_iters * 4
     assert int(s1.algo.updates) == TINY.num_iters * TINY.updates_per_iter
-    same = jax.tree.map(
-        lambda a, b: np.array_equal(a, b), s1.algo.actor_params, s2.algo.actor_params
-    )
-    assert all(jax.tree.leaves(same))
+    assert _allclose(s1.algo.actor_params, s2.algo.actor_params, atol=0)
     differ = jax.tree.map(
         lambda a, b: np.array_equal(a, b), s1.algo.actor_params, s3.algo.actor_params
     )
     assert not any(jax.tree.leaves(differ))
     assert not np.array_equal(s1.buffer.data.obs, s3.buffer.data.obs)
+
+
+def test_trainer_stores_terminated_and_pre_reset_next_state():
+    """Replay keeps ``terminated`` (never the time-limit truncation) and the last state of a
+    finished episode, not the auto-reset one."""
+    cfg = dataclasses.replace(
+        TINY, env=EnvParams(episode_length=5), warmup_env_steps=4 * 12, total_env_steps=4 * 12
+    )
+    tr = make_train(cfg)
+    hp = cfg.default_hparams()
+    ts = jax.jit(tr.warmup)(jax.jit(tr.init)(jax.random.PRNGKey(0), hp), hp)
+    d = jax.tree.map(np.asarray, ts.buffer.data)
+    rows = int(ts.buffer.size)
+    assert rows == 48 and not d.terminated[:rows].any()  # 2 truncations per world, no terminal
+    # rows are written 4 (worlds) at a time; step 5 ends each episode (row block 4)
+    end = slice(16, 20)
+    nxt = slice(20, 24)  # the first step of the next episode
+    step = np.linalg.norm(d.next_pos[end] - d.pos[end], axis=-1)
+    assert step.max() < 0.2  # one step of motion, not a jump to a fresh scene
+    assert not np.allclose(d.pos[nxt], d.next_pos[end])  # the reset scene starts elsewhere
+    env = MultiRobotEnv()
+    for w in range(4):
+        st = jax.tree.map(lambda x, w=w: x[w], ts.env_state).replace(
+            pos=jnp.asarray(d.next_pos[end][w]),
+            vel=jnp.asarray(d.next_vel[end][w]),
+            goal=jnp.asarray(d.goal[end][w]),
+        )
+        np.testing.assert_allclose(env.get_obs(st, cfg.env), d.next_obs[end][w], atol=1e-6)
 
 
 def test_vmap_over_seeds_and_alpha_init(tiny_run):
@@ -191,12 +380,8 @@ def test_vmap_over_seeds_and_alpha_init(tiny_run):
     assert metrics["alpha"].shape == (4, TINY.num_chunks, 3)
     # Seed/alpha 0 of the vmapped program equals the unbatched run.
     single, _ = jax.jit(tr.train)(keys[0], jax.tree.map(lambda v: v[0], hps))
-    close = jax.tree.map(
-        lambda a, b: np.allclose(a[0], b, atol=1e-5),
-        states.algo.actor_params,
-        single.algo.actor_params,
-    )
-    assert all(jax.tree.leaves(close))
+    first = jax.tree.map(lambda x: x[0], states.algo.actor_params)
+    assert _allclose(first, single.algo.actor_params, atol=1e-5)
 
 
 def test_chunk_compiles_once(tiny_run):
@@ -214,40 +399,37 @@ def test_chunk_compiles_once(tiny_run):
     assert len(traces) == 1
 
 
-def test_evaluate_runs_and_uses_deterministic_policy(tiny_run):
+def test_evaluate_uses_validation_scenes_and_deterministic_actions(tiny_run):
     tr, hp, _ = tiny_run
     ts = jax.jit(tr.init)(jax.random.PRNGKey(0), hp)
     ev = jax.jit(tr.evaluate)(ts)
-    ev2 = jax.jit(tr.evaluate)(ts)
-    assert set(ev) >= {
-        "success",
-        "collisions",
-        "collision_episode",
-        "total_distance",
-        "total_time",
-        "total_reward",
-        "min_distance",
-    }
-    assert all(float(ev[k]) == float(ev2[k]) for k in ev)
+    actor = ts.algo.actor_params
+    det = lambda k, obs, s: tr.algorithm.actors.deterministic(actor, obs)
+    sampled = lambda k, obs, s: tr.algorithm.actors.sample(actor, obs, k)[0]
+    m_det = evaluate_case(det, "random3", TINY.env, TINY.eval_episodes, split="val")
+    m_test = evaluate_case(det, "random3", TINY.env, TINY.eval_episodes, split="test")
+    m_smp = evaluate_case(sampled, "random3", TINY.env, TINY.eval_episodes, split="val")
+    for k in ("success", "total_distance", "total_time", "collisions", "min_distance"):
+        np.testing.assert_allclose(ev[f"random3/{k}"], m_det[k], rtol=1e-6)
+        np.testing.assert_allclose(ev[k], m_det[k], rtol=1e-6)  # one case: mean = the case
+    assert float(ev["total_distance"]) != float(m_smp["total_distance"])
+    assert float(ev["total_distance"]) != float(m_test["total_distance"])  # other scenes
+    np.testing.assert_allclose(ev["score"], ev["success"] - ev["collision_episode"])
 
 
-def test_ego_critic_is_robot_permutation_equivariant():
-    """Q_i of the ego critic depends on which robot is i, not on the robots' order."""
-    cfg = dataclasses.replace(TINY, critic_mode="ego")
-    env = MultiRobotEnv()
-    algo = make_masac(cfg, env.obs_dim(cfg.env), env.global_state_dim(cfg.env))
-    st = algo.init(jax.random.PRNGKey(0), cfg.default_hparams())
-    b = _batch(jax.random.PRNGKey(1))
-    net = algo.network
-    q = net.q_all(st.critic_params, b.gstate, b.obs, b.action)  # [2, B, N]
-    perm = jnp.array([1, 2, 0])  # a cyclic relabelling keeps every robot's ego ordering
-    gs = b.gstate.reshape(b.gstate.shape[0], -1, 3, 2)[:, :, perm].reshape(b.gstate.shape)
-    qp = net.q_all(st.critic_params, gs, b.obs[:, perm], b.action[:, perm])
-    assert np.allclose(qp, q[..., perm], atol=1e-5)
-    for i in range(3):
-        assert np.allclose(
-            net.q_of(st.critic_params, b.gstate, b.obs, b.action, i), q[..., i], atol=1e-6
-        )
+def test_tiny_mixed_team_training_run():
+    """Padded slots, team sizes 2..5 and density arenas train end to end in one program; the
+    replay holds every team size; validation covers two team sizes."""
+    tr = make_train(MIXED)
+    hp = MIXED.default_hparams()
+    ts, m = jax.jit(tr.train)(jax.random.PRNGKey(0), hp)
+    assert m["alpha"].shape == (MIXED.num_chunks, 5)
+    for leaf in jax.tree.leaves(m):
+        assert np.all(np.isfinite(leaf))
+    sizes = np.asarray(ts.buffer.data.active[: int(ts.buffer.size)]).sum(-1)
+    assert set(np.unique(sizes).tolist()) == {2, 3, 4, 5}
+    ev = jax.jit(tr.evaluate)(ts)
+    assert {"random3/success", "random6/success", "score"} <= set(ev)
 
 
 @pytest.mark.slow
@@ -255,7 +437,7 @@ def test_learns_single_robot_navigation():
     """End to end: one robot learns to reach random goals (measured ~100% after 12k updates)."""
     cfg = dataclasses.replace(
         PRESETS["cpu"],
-        env=EnvParams(num_robots=1),
+        env=EnvParams(num_robots=1, progress_scale=5.0),
         actor_hidden=(64, 64),
         critic_hidden=(64, 64),
         num_envs=16,
@@ -263,14 +445,21 @@ def test_learns_single_robot_navigation():
         iters_per_chunk=250,
         total_env_steps=10_000 + 16 * 250 * 12,
         eval_episodes=100,
+        eval_cases=("random3",),
     )
     tr = make_train(cfg)
     hp = cfg.default_hparams()
     ts = jax.jit(tr.warmup)(jax.jit(tr.init)(jax.random.PRNGKey(0), hp), hp)
-    before = float(jax.jit(tr.evaluate)(ts)["success"])
+    one_robot = dataclasses.replace(CASES["random3"], num_robots=1)
+
+    def success(ts):
+        a = ts.algo.actor_params
+        ctrl = lambda k, obs, s: tr.algorithm.actors.deterministic(a, obs)
+        return float(evaluate_case(ctrl, one_robot, cfg.env, 100, split="val")["success"])
+
+    before = success(ts)
     chunk = jax.jit(tr.chunk)
     for _ in range(cfg.num_chunks):
         ts, m = chunk(ts, hp)
-    after = jax.jit(tr.evaluate)(ts)
     assert before < 0.3
-    assert float(after["success"]) >= 0.9, after
+    assert success(ts) >= 0.9

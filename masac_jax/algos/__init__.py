@@ -5,6 +5,8 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from masac_jax.algos.common import Algorithm
+from masac_jax.algos.ddpg import make_maddpg, make_matd3
+from masac_jax.algos.maac import make_maac
 from masac_jax.algos.masac import make_masac
 from masac_jax.config import ALGORITHM_NAMES, TrainConfig
 
@@ -12,6 +14,9 @@ __all__ = ["ALGORITHMS", "Algorithm", "make_algorithm"]
 
 ALGORITHMS: dict[str, Callable[[TrainConfig], Algorithm]] = {
     "masac": make_masac,
+    "maddpg": make_maddpg,
+    "matd3": make_matd3,
+    "maac": make_maac,
 }
 assert tuple(ALGORITHMS) == ALGORITHM_NAMES
 

@@ -1,0 +1,155 @@
+"""The learned baselines on the shared trainer: MADDPG, MATD3 and MAAC mechanics, the registry."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from masac_jax.algos import ALGORITHMS, make_algorithm
+from masac_jax.algos.common import make_critics
+from masac_jax.algos.ddpg import exploration_std, smooth_actions
+from masac_jax.algos.maac import make_maac_losses
+from masac_jax.train import make_train
+from tests.test_masac import TINY, _allclose, _batch
+
+BASELINES = {
+    "maddpg": dict(algorithm="maddpg"),
+    "matd3": dict(algorithm="matd3"),
+    "maac": dict(algorithm="maac", critic="attention"),
+}
+
+
+def _cfg(name, **kw):
+    return dataclasses.replace(TINY, **BASELINES[name], **kw)
+
+
+def test_registry_lists_every_learner_and_rejects_unknown_names():
+    assert set(ALGORITHMS) == {"masac", "maddpg", "matd3", "maac"}
+    with pytest.raises(ValueError, match="unknown algorithm 'qmix'.*maac.*maddpg.*masac.*matd3"):
+        make_algorithm(dataclasses.replace(TINY, algorithm="qmix"))
+    with pytest.raises(ValueError, match="critic must be 'attention'"):
+        make_train(dataclasses.replace(TINY, algorithm="maac", critic="knn"))
+
+
+@pytest.mark.parametrize("name", ["maddpg", "matd3"])
+def test_deterministic_policy_gradient_follows_the_critic(name):
+    """The actor step moves each robot's action along dQ_i/da_i: after a small step, Q of the
+    new deterministic actions is higher on the same batch."""
+    cfg = _cfg(name, lr_actor=1e-3)
+    algo = make_algorithm(cfg)
+    hp = cfg.default_hparams()
+    st = algo.init(jax.random.PRNGKey(0), hp)
+    critics = make_critics(cfg, heads=2 if name == "matd3" else 1)
+    batch = _batch(jax.random.PRNGKey(1))
+    inp = batch.critic_input()
+
+    @jax.jit
+    def q_mean(actor_params, critic_params):
+        a = algo.actors.deterministic(actor_params, batch.obs)
+        return critics.q_own(critic_params, inp, batch.action, a)[0].mean()
+
+    q_of = lambda a, c: float(q_mean(a, c))
+
+    new, m = jax.jit(algo.update)(st, batch, jax.random.PRNGKey(2), hp)
+    assert q_of(new.actor_params, new.critic_params) > q_of(st.actor_params, new.critic_params)
+    assert float(m["actor_loss"]) == pytest.approx(-q_of(st.actor_params, new.critic_params), 1e-4)
+
+
+@pytest.mark.parametrize("name", ["maddpg", "matd3"])
+def test_target_actor_is_polyak_averaged(name):
+    cfg = _cfg(name, tau=0.5, policy_delay=1)
+    algo = make_algorithm(cfg)
+    hp = cfg.default_hparams()
+    st = algo.init(jax.random.PRNGKey(0), hp)
+    new, _ = jax.jit(algo.update)(st, _batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2), hp)
+    want = jax.tree.map(lambda a, t: 0.5 * a + 0.5 * t, new.actor_params, st.target_actor_params)
+    assert _allclose(new.target_actor_params, want)
+    assert not _allclose(new.target_actor_params, st.target_actor_params, atol=0)
+
+
+def test_matd3_delays_actor_and_targets():
+    cfg = _cfg("matd3", policy_delay=3)
+    algo = make_algorithm(cfg)
+    hp = cfg.default_hparams()
+    st = algo.init(jax.random.PRNGKey(0), hp)
+    batch = _batch(jax.random.PRNGKey(1))
+    upd = jax.jit(algo.update)
+    moved_actor = moved_target = 0
+    for i in range(7):
+        new, m = upd(st, batch, jax.random.PRNGKey(10 + i), hp)
+        moved_actor += not _allclose(new.actor_params, st.actor_params, atol=0)
+        moved_target += not _allclose(new.target_critic_params, st.target_critic_params, atol=0)
+        st = new
+    assert moved_actor == moved_target == 3  # updates 0, 3, 6 of 7
+    assert int(st.actor_updates) == 3 and int(st.updates) == 7
+
+
+def test_matd3_smoothing_noise_is_clipped():
+    """With a smoothing std far above the clip, every target action stays within the clip of
+    the target actor's action and within the action bound, and the clip is reached."""
+    a = jax.random.uniform(jax.random.PRNGKey(0), (64, 3, 2), minval=-1, maxval=1)
+    out = smooth_actions(a, jax.random.PRNGKey(1), std=10.0, clip=0.1)
+    inside = np.clip(np.asarray(a), -0.9, 0.9) == np.asarray(a)  # away from the bound
+    d = np.abs(np.asarray(out) - np.asarray(a))
+    assert d.max() <= 0.1 + 1e-6 and np.abs(np.asarray(out)).max() <= 1.0
+    assert np.isclose(d[inside], 0.1, atol=1e-6).mean() > 0.9  # nearly all noise was clipped
+    small = smooth_actions(a, jax.random.PRNGKey(1), std=0.01, clip=0.1)
+    assert 0 < np.abs(np.asarray(small) - np.asarray(a)).max() < 0.1
+
+
+def test_exploration_noise_schedule_decays_linearly():
+    cfg = _cfg("maddpg", explore_noise=0.4, explore_noise_final=0.1)
+    total = cfg.total_env_steps
+    assert float(exploration_std(cfg, jnp.int32(0))) == pytest.approx(0.4)
+    assert float(exploration_std(cfg, jnp.int32(total // 2))) == pytest.approx(0.25, abs=1e-3)
+    assert float(exploration_std(cfg, jnp.int32(10 * total))) == pytest.approx(0.1)
+
+
+def test_maac_counterfactual_baseline_marginalizes_own_action():
+    """b_i averages Q_i over robot i's own sampled actions: it ignores robot i's stored action
+    but not the others', and equals the mean of q_own over the same samples."""
+    cfg = _cfg("maac", maac_action_samples=16)
+    algo = make_algorithm(cfg)
+    st = algo.init(jax.random.PRNGKey(0), cfg.default_hparams())
+    critics = make_critics(cfg, heads=1)
+    _, _, baseline = make_maac_losses(algo.actors, critics, 16)
+    batch = _batch(jax.random.PRNGKey(1))
+    key = jax.random.PRNGKey(5)
+
+    @jax.jit
+    def both(batch):
+        b = baseline(st.critic_params, st.actor_params, batch, key)
+
+        def one(k):
+            a = algo.actors.sample(st.actor_params, batch.obs, k)[0]
+            return critics.q_own(st.critic_params, batch.critic_input(), batch.action, a)[0]
+
+        return b, jnp.mean(jax.vmap(one)(jax.random.split(key, 16)), 0)
+
+    b, direct = both(batch)
+    moved = batch.replace(action=batch.action.at[:, 0].set(-batch.action[:, 0]))
+    b2, _ = both(moved)
+    np.testing.assert_allclose(b[:, 0], b2[:, 0], atol=1e-6)
+    assert not np.allclose(b[:, 1:], b2[:, 1:], atol=1e-6)
+    np.testing.assert_allclose(b, direct, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", sorted(BASELINES))
+def test_baseline_trains_deterministically_with_finite_metrics(name):
+    cfg = _cfg(name)
+    tr = make_train(cfg)
+    hp = cfg.default_hparams()
+    train = jax.jit(tr.train)
+    s1, m1 = train(jax.random.PRNGKey(0), hp)
+    s2, _ = train(jax.random.PRNGKey(0), hp)
+    s3, _ = train(jax.random.PRNGKey(1), hp)
+    for leaf in jax.tree.leaves(m1):
+        assert np.all(np.isfinite(leaf))
+    a = lambda s: tr.algorithm.actor_params(s.algo)
+    assert _allclose(a(s1), a(s2), atol=0)
+    assert not _allclose(a(s1), a(s3), atol=1e-6)
+    assert int(tr.algorithm.updates(s1.algo)) == cfg.num_iters * cfg.updates_per_iter
