@@ -75,7 +75,7 @@ _batch_jit = jax.jit(_transition, static_argnums=(2,))
 
 def _algo(config):
     algo = make_algorithm(config)
-    return algo, algo.init(jax.random.PRNGKey(0), config.default_hparams())
+    return algo, jax.jit(algo.init)(jax.random.PRNGKey(0), config.default_hparams())
 
 
 def _critics(config):

@@ -1,0 +1,87 @@
+"""Policies: save/load for stochastic and deterministic actors, clear errors on bad files, the
+observation and dynamics fields a policy fixes, and loading from a training run."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from masac_jax.algos import make_algorithm
+from masac_jax.policy import DYNAMICS_FIELDS, OBS_FIELDS, Policy, load_pretrained
+from tests.test_masac import TINY
+
+
+def _policy(kind: str) -> Policy:
+    cfg = dataclasses.replace(TINY, algorithm="masac" if kind == "gaussian" else "maddpg")
+    algo = make_algorithm(cfg)
+    st = jax.jit(algo.init)(jax.random.PRNGKey(0), cfg.default_hparams())
+    return Policy.from_config(algo.actor_params(st), cfg, algo.actors.kind, {"note": "test"})
+
+
+@pytest.mark.parametrize("kind", ["gaussian", "deterministic"])
+def test_save_load_roundtrip_keeps_actions(kind, tmp_path):
+    pol = _policy(kind)
+    obs = jax.random.normal(jax.random.PRNGKey(1), (5, 4, pol.obs_dim))
+    pol.save(tmp_path)
+    back = Policy.load(tmp_path)
+    assert back.kind == kind and back.info == {"note": "test"}
+    assert back.env_fields == pol.env_fields
+    np.testing.assert_array_equal(jax.jit(back.act)(obs), jax.jit(pol.act)(obs))
+    a = np.asarray(jax.jit(pol.act)(obs))
+    assert a.shape == (5, 4, 2) and np.abs(a).max() <= 1.0
+    if kind == "gaussian":
+        s1 = jax.jit(pol.act)(obs, jax.random.PRNGKey(2))
+        assert not np.allclose(s1, a) and np.abs(np.asarray(s1)).max() <= 1.0
+    else:
+        with pytest.raises(ValueError, match="deterministic policy has no sampled actions"):
+            pol.act(obs, jax.random.PRNGKey(2))
+
+
+def test_policy_fixes_observation_and_dynamics_fields():
+    pol = _policy("gaussian")
+    assert set(pol.env_fields) == set(OBS_FIELDS) | set(DYNAMICS_FIELDS)
+    p = pol.env_params(7, arena_half_size=1.5, episode_length=90)
+    assert (p.num_robots, p.arena_half_size, p.episode_length) == (7, 1.5, 90)
+    for name, value in (("damping", 0.5), ("dt", 0.05), ("sensing_radius", 3.0)):
+        with pytest.raises(ValueError, match=f"trained with {name}="):
+            pol.env_params(3, **{name: value})
+        with pytest.raises(ValueError, match=f"EnvParams.{name}="):
+            pol.check_params(p.replace(**{name: value}))
+    pol.check_params(p)  # the policy's own world passes
+
+
+def test_corrupt_or_truncated_files_name_the_file(tmp_path):
+    pol = _policy("gaussian")
+    pol.save(tmp_path)
+    (tmp_path / "policy.json").write_text('{"actor_hidden": [16]')  # truncated json
+    with pytest.raises(ValueError, match="policy.json is not a valid policy file"):
+        Policy.load(tmp_path)
+    pol.save(tmp_path)
+    raw = (tmp_path / "actor_params.npz").read_bytes()
+    (tmp_path / "actor_params.npz").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(ValueError, match="actor_params.npz is corrupt or truncated"):
+        Policy.load(tmp_path)
+    (tmp_path / "actor_params.npz").unlink()
+    with pytest.raises(FileNotFoundError, match="no actor_params.npz"):
+        Policy.load(tmp_path)
+    pol.save(tmp_path)
+    meta = json.loads((tmp_path / "policy.json").read_text())
+    meta["obs_dim"] += 1
+    (tmp_path / "policy.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="obs_dim"):
+        Policy.load(tmp_path)
+
+
+def test_obs_shape_checked_and_unknown_pretrained_name():
+    pol = _policy("gaussian")
+    with pytest.raises(ValueError, match=f"obs_dim={pol.obs_dim}"):
+        pol.act(np.zeros((3, pol.obs_dim + 1)))
+    with pytest.raises(ValueError, match="no shipped policy 'qmix'"):
+        load_pretrained("qmix")
+    shipped = load_pretrained()
+    a = np.asarray(jax.jit(shipped.act)(np.zeros((3, shipped.obs_dim))))
+    assert a.shape == (3, 2) and np.isfinite(a).all()
