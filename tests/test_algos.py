@@ -13,6 +13,8 @@ from masac_jax.algos import ALGORITHMS, make_algorithm
 from masac_jax.algos.common import make_critics
 from masac_jax.algos.ddpg import exploration_std, smooth_actions
 from masac_jax.algos.maac import make_maac_losses
+from masac_jax.config import PRESETS
+from masac_jax.evaluate import EvalCase, evaluate_case
 from masac_jax.train import make_train
 from tests.test_masac import TINY, _allclose, _batch
 
@@ -153,3 +155,52 @@ def test_baseline_trains_deterministically_with_finite_metrics(name):
     assert _allclose(a(s1), a(s2), atol=0)
     assert not _allclose(a(s1), a(s3), atol=1e-6)
     assert int(tr.algorithm.updates(s1.algo)) == cfg.num_iters * cfg.updates_per_iter
+
+
+TWO_ROBOTS = EvalCase("random", 2, 0.6, 30)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["masac", "maddpg", "matd3", "maac"])
+def test_learner_learns_two_robot_task_with_interaction(name):
+    """Two robots in a 1.2 m arena (they meet in most scenes), 48k env steps, 12k updates.
+    Measured on validation scenes at this budget: 0.81-0.94 success for the four learners."""
+    env = PRESETS["cpu"].env.replace(
+        num_robots=2,
+        min_team_size=0,
+        density_min=0.0,
+        density_max=0.0,
+        arena_half_size=TWO_ROBOTS.arena_half_size,
+        episode_length=TWO_ROBOTS.episode_length,
+    )
+    cfg = dataclasses.replace(
+        PRESETS["cpu"],
+        env=env,
+        algorithm=name,
+        critic="attention" if name == "maac" else "knn",
+        actor_hidden=(64, 64),
+        critic_hidden=(64, 64),
+        batch_size=64,
+        buffer_size=50_000,
+        total_env_steps=50_000,
+        warmup_env_steps=2_000,
+        iters_per_chunk=250,
+    )
+    tr = make_train(cfg)
+    hp = cfg.default_hparams()
+
+    @jax.jit
+    def success(ts):
+        actor = tr.algorithm.actor_params(ts.algo)
+        ctrl = lambda k, obs, s: tr.algorithm.actors.deterministic(actor, obs)
+        return evaluate_case(ctrl, TWO_ROBOTS, cfg.env, 200, split="val")
+
+    ts = jax.jit(tr.warmup)(jax.jit(tr.init)(jax.random.PRNGKey(0), hp), hp)
+    before = success(ts)
+    chunk = jax.jit(tr.chunk)
+    for _ in range(cfg.num_chunks):
+        ts, _ = chunk(ts, hp)
+    after = success(ts)
+    assert float(before["success"]) < 0.1
+    assert float(after["success"]) >= 0.5, after
+    assert float(after["collision_episode"]) <= 0.25, after
