@@ -1,23 +1,25 @@
-"""masac-jax: MASAC front-end, safety-zone minimal-snap back-end, and the hybrid planner."""
+"""masac-jax: MASAC front-end, safety-zone minimal-snap back-end, and the hybrid planner.
 
-from masac_jax.config import PRESETS, HParams, TrainConfig
-from masac_jax.evaluate import episode_metrics, evaluate, rollout
-from masac_jax.planner import HybridPlanner, PlanResult
-from masac_jax.policy import Policy, load_policy, load_pretrained
-from masac_jax.train import TrainState, make_train
+The names below are imported from their modules on first use, so ``import masac_jax.config``
+(or ``python -m experiments.train --help``) loads neither the planner nor the back-end ``qp``.
+"""
 
-__all__ = [
-    "PRESETS",
-    "HParams",
-    "HybridPlanner",
-    "PlanResult",
-    "Policy",
-    "TrainConfig",
-    "TrainState",
-    "episode_metrics",
-    "evaluate",
-    "load_policy",
-    "load_pretrained",
-    "make_train",
-    "rollout",
-]
+from masac_jax._lazy import lazy_exports
+
+_EXPORTS = {
+    "PRESETS": "masac_jax.config",
+    "HParams": "masac_jax.config",
+    "TrainConfig": "masac_jax.config",
+    "episode_metrics": "masac_jax.evaluate",
+    "rollout": "masac_jax.evaluate",
+    "load_frontend": "masac_jax.frontends",
+    "HybridPlanner": "masac_jax.planner",
+    "PlanResult": "masac_jax.planner",
+    "Policy": "masac_jax.policy",
+    "load_policy": "masac_jax.policy",
+    "load_pretrained": "masac_jax.policy",
+    "TrainState": "masac_jax.train",
+    "make_train": "masac_jax.train",
+}
+__all__ = sorted(_EXPORTS)
+__getattr__, __dir__ = lazy_exports(__name__, globals(), _EXPORTS)

@@ -2,14 +2,18 @@
 
 ``HybridPlanner(frontend, backend).plan(starts, goals)`` rolls the front-end out in the world
 (one waypoint per ``dt``), turns each robot's waypoints into a smooth trajectory with ``qp.smooth``
-and reports the front-end metrics (Table III), the back-end metrics (Table V), the solver status and
-the minimum pairwise distance of the smooth trajectories. Scenes are batched and everything after
-input validation is one jitted program per input shape.
+and reports the front-end metrics (Table III), each robot's arrival, the back-end metrics
+(Table V), the solver status and the minimum pairwise distance of the smooth trajectories.
+``HybridPlanner.smooth(waypoints)`` runs the back-end alone on waypoints a user already has.
+Scenes are batched and everything after input validation is one jitted program per input shape.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -20,31 +24,153 @@ from flax import struct
 import qp
 from envs import EnvParams, validate_params, validate_scene
 from masac_jax.evaluate import episode_metrics, rollout
+from masac_jax.frontends import as_controller, load_frontend
 from masac_jax.policy import Policy, load_pretrained
 from qp.metrics import DEFAULT_INTERVAL as METRIC_INTERVAL
 from qp.metrics import sample_times
 
 DENSE_INTERVAL = 0.01  # seconds between samples of the smooth-trajectory separation check
+PLAN_FORMAT = "masac_jax.PlanResult/1"
+"""The ``format`` entry of a file written by ``PlanResult.save``."""
 
-__all__ = ["HybridPlanner", "PlanResult", "hold_at_goal"]
+__all__ = ["PLAN_FORMAT", "HybridPlanner", "PlanResult", "hold_at_goal"]
 
 
 @struct.dataclass
 class PlanResult:
-    """Outputs of ``HybridPlanner.plan`` for ``B`` scenes of ``N`` robots (``B`` absent for one)."""
+    """Outputs of ``HybridPlanner.plan`` / ``smooth`` for ``B`` scenes of ``N`` robots (``B``
+    absent for one scene). A pytree: ``jax.tree.map`` and indexing by scene work on it."""
 
-    waypoints: jax.Array  # [B, N, T+1, 2] front-end waypoints (held at the goal once reached)
-    trajectory: qp.Trajectory  # batched [B, N]: evaluate(t) -> [B, N, len(t), 2]
-    frontend: dict[str, jax.Array]  # Table III metrics per scene, each [B]
-    backend: dict[str, jax.Array]  # Table V metrics per robot, each [B, N]
-    status: qp.SolveStatus  # back-end solver status per robot, each [B, N]
-    min_distance_waypoints: jax.Array  # [B] smallest pairwise distance of the sampled polylines
-    min_distance_smooth: jax.Array  # [B] smallest pairwise distance of the smooth trajectories
+    waypoints: jax.Array
+    """``[B, N, T+1, 2]`` front-end waypoints, one every ``dt`` (held at the goal once reached)."""
+    goals: jax.Array
+    """``[B, N, 2]`` each robot's goal."""
+    trajectory: qp.Trajectory
+    """The smooth trajectories, batched ``[B, N]``: ``evaluate(t) -> [B, N, len(t), 2]``."""
+    frontend: dict[str, jax.Array]
+    """Table III metrics of the front-end episode, each ``[B]`` (empty for ``smooth``)."""
+    backend: dict[str, jax.Array]
+    """Table V metrics per robot trajectory, each ``[B, N]``, sampled every 0.05 s."""
+    status: qp.SolveStatus
+    """The back-end solver status per robot, each ``[B, N]`` (``trajectory.status``)."""
+    arrival_step: jax.Array
+    """``[B, N]`` int: the first step after which the robot is within ``goal_radius`` of its
+    goal (Table III's convention: ``T`` if it never arrives, see ``reached``)."""
+    reached: jax.Array
+    """``[B, N]`` bool: the robot came within ``goal_radius`` of its goal."""
+    min_distance_waypoints: jax.Array
+    """``[B]`` smallest pairwise distance of the waypoints."""
+    min_distance_smooth: jax.Array
+    """``[B]`` smallest pairwise distance of the smooth trajectories, sampled every 0.01 s."""
     dt: float = struct.field(pytree_node=False, default=0.1)
+    """Seconds between waypoints."""
+    arena_half_size: float = struct.field(pytree_node=False, default=1.0)
+    """Half-size of the square arena the scene lives in (m)."""
+    safe_distance: float = struct.field(pytree_node=False, default=0.3)
+    """Centre distance below which two robots collide (m)."""
+    goal_radius: float = struct.field(pytree_node=False, default=0.1)
+    """Distance to the goal below which a robot has arrived (m)."""
 
     def sample(self, t: jax.Array, derivative: int = 0) -> jax.Array:
         """Positions (or a derivative) at absolute times ``t``: ``[B, N, len(t), 2]``."""
         return self.trajectory.evaluate(jnp.asarray(t), derivative)
+
+    def to_numpy(self) -> PlanResult:
+        """The same result with every array a NumPy array (on the host)."""
+        return jax.tree.map(np.asarray, self)
+
+    def _arrays(self) -> dict[str, np.ndarray]:
+        r = self.to_numpy()
+        out = {
+            "waypoints": r.waypoints,
+            "goals": r.goals,
+            "arrival_step": r.arrival_step,
+            "reached": r.reached,
+            "min_distance_waypoints": r.min_distance_waypoints,
+            "min_distance_smooth": r.min_distance_smooth,
+            "trajectory.coeffs": r.trajectory.coeffs,
+            "trajectory.durations": r.trajectory.durations,
+        }
+        for f in dataclasses.fields(qp.SolveStatus):
+            out[f"status.{f.name}"] = getattr(r.status, f.name)
+        out.update({f"frontend.{k}": v for k, v in r.frontend.items()})
+        out.update({f"backend.{k}": v for k, v in r.backend.items()})
+        return out
+
+    def save(self, path: str | Path, metadata: dict[str, Any] | None = None) -> Path:
+        """Writes the result as JSON (every array with its dtype and shape, exactly) and returns
+        the path. ``metadata``: any JSON-serializable dict stored beside it (``load`` skips it;
+        ``json.load`` reads it)."""
+        path = Path(path)
+        arrays = {
+            name: {"dtype": str(a.dtype), "shape": list(a.shape), "data": a.tolist()}
+            for name, a in self._arrays().items()
+        }
+        doc = {
+            "format": PLAN_FORMAT,
+            "static": {
+                "dt": self.dt,
+                "arena_half_size": self.arena_half_size,
+                "safe_distance": self.safe_distance,
+                "goal_radius": self.goal_radius,
+                "method": self.trajectory.method,
+            },
+            "arrays": arrays,
+            "metadata": metadata or {},
+        }
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(doc, allow_nan=True))
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> PlanResult:
+        """A result written by ``save``, with NumPy arrays. Raises ``ValueError`` naming the file
+        when it is not such a file or its solver-status fields differ from ``qp.SolveStatus``."""
+        path = Path(path)
+        try:
+            doc = json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise ValueError(f"{path} is not a saved PlanResult: invalid JSON ({err})") from None
+        if not isinstance(doc, dict) or doc.get("format") != PLAN_FORMAT:
+            raise ValueError(f"{path} is not a saved PlanResult (format {PLAN_FORMAT!r})")
+        arr = {
+            name: np.asarray(a["data"], dtype=a["dtype"]).reshape(a["shape"])
+            for name, a in doc["arrays"].items()
+        }
+
+        def group(prefix: str) -> dict[str, np.ndarray]:
+            return {k[len(prefix) :]: v for k, v in arr.items() if k.startswith(prefix)}
+
+        status = group("status.")
+        want = {f.name for f in dataclasses.fields(qp.SolveStatus)}
+        if set(status) != want:
+            raise ValueError(
+                f"{path}: solver status fields {sorted(status)} differ from qp.SolveStatus's "
+                f"{sorted(want)}"
+            )
+        st = qp.SolveStatus(**status)
+        static = doc["static"]
+        return cls(
+            waypoints=arr["waypoints"],
+            goals=arr["goals"],
+            trajectory=qp.Trajectory(
+                coeffs=arr["trajectory.coeffs"],
+                durations=arr["trajectory.durations"],
+                status=st,
+                method=static["method"],
+            ),
+            frontend=group("frontend."),
+            backend=group("backend."),
+            status=st,
+            arrival_step=arr["arrival_step"],
+            reached=arr["reached"],
+            min_distance_waypoints=arr["min_distance_waypoints"],
+            min_distance_smooth=arr["min_distance_smooth"],
+            dt=static["dt"],
+            arena_half_size=static["arena_half_size"],
+            safe_distance=static["safe_distance"],
+            goal_radius=static["goal_radius"],
+        )
 
 
 def hold_at_goal(
@@ -65,34 +191,43 @@ def hold_at_goal(
     return jnp.swapaxes(held, 0, 1)
 
 
-def _as_controller(frontend: Any, params: EnvParams) -> Callable:
-    """A rollout controller ``(key, obs, state) -> action [N, 2]`` from any front-end."""
-    from masac_jax.orca import ORCAController
+def _first_arrival(reached: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(arrival_step, ever)`` of ``reached [..., T, N]`` (within the goal after each step)."""
+    t = reached.shape[-2]
+    ever = reached.any(axis=-2)
+    return jnp.where(ever, jnp.argmax(reached, axis=-2) + 1, t).astype(jnp.int32), ever
 
-    if isinstance(frontend, Policy):
-        return frontend.controller
-    if isinstance(frontend, ORCAController):  # perfect sensing: reads the full state
-        return lambda key, obs, state: frontend(key, obs, state, params)
-    if not callable(frontend):
-        raise TypeError(
-            f"frontend must be a Policy, an ORCA controller or a callable mapping "
-            f"observations to actions, got {type(frontend).__name__}"
-        )
-    return lambda key, obs, state: frontend(obs)
+
+def _check_batch(name: str, x: np.ndarray, tail: tuple[int | None, ...]) -> None:
+    """``x`` is ``[*tail]`` or ``[B, *tail]`` (``None``: any size) and finite."""
+    ok = x.ndim in (len(tail), len(tail) + 1) and all(
+        want is None or got == want
+        for got, want in zip(x.shape[x.ndim - len(tail) :], tail, strict=True)
+    )
+    if not ok:
+        dims = ", ".join("n" if w is None else str(w) for w in tail)
+        raise ValueError(f"{name} must be [{dims}] or [batch, {dims}], got {list(x.shape)}")
+    if not np.all(np.isfinite(x)):
+        raise ValueError(f"{name} must be finite (found NaN or inf)")
 
 
 class HybridPlanner:
     """Front-end + back-end, configurable independently.
 
     Args:
-      frontend: a ``Policy`` (default: ``load_pretrained()``), an ORCA world-mode controller
-        (``masac_jax.orca``; perfect sensing), or any callable ``obs [N, obs_dim] -> [N, 2]``.
+      frontend: a ``Policy`` (default: ``load_pretrained()``), a ``ScriptedPolicy``, an
+        ``ORCAController`` (``masac_jax.baselines``; perfect sensing), any callable
+        ``obs [N, obs_dim] -> [N, 2]``, or a name of ``masac_jax.frontends.FRONTENDS`` or a
+        policy or run directory (``masac_jax.frontends.load_frontend``).
       backend: one of ``qp.METHODS`` (default ``min_snap_corridor``, the paper's method).
-      backend_options: keyword options for ``qp.smooth`` (``half_length=0.05``, ...).
+      backend_options: keyword options for ``qp.smooth`` (``half_length=0.05``,
+        ``solver="boxosqp"``, ...); an unknown or bad one raises ``qp.smooth``'s ``ValueError``
+        here, naming it.
       env: world parameters other than the team size (default: the policy's observation options
         on the default world); ``num_robots`` is taken from the scene.
       team_sizes: the team sizes the front-end serves (default: any size >= 1).
-      hold_goal: replace a robot's waypoints after it first reaches its goal by the goal.
+      hold_goal: replace a robot's waypoints after it first reaches its goal by a glide onto the
+        goal (``hold_at_goal``).
     """
 
     def __init__(
@@ -106,15 +241,24 @@ class HybridPlanner:
     ):
         if backend not in qp.METHODS:
             raise ValueError(f"backend must be one of {qp.METHODS}, got {backend!r}")
-        self.frontend = load_pretrained() if frontend is None else frontend
+        self.env_overrides = dict(env or {})
+        if frontend is None:
+            frontend = load_pretrained()
+        elif isinstance(frontend, str | Path):
+            frontend, _ = load_frontend(frontend, EnvParams(num_robots=1, **self.env_overrides))
+        self.frontend = frontend
         self.backend = backend
         self.backend_options = dict(backend_options or {})
-        qp.SmoothOptions(**self.backend_options).validate()
-        self.env_overrides = dict(env or {})
+        # qp.smooth checks its options (for every method alike) before tracing: an abstract call
+        # of the cheapest method runs exactly that check.
+        jax.eval_shape(
+            lambda w: qp.smooth(w, 0.1, method="polyline", **self.backend_options),
+            jax.ShapeDtypeStruct((3, 2), jnp.float32),
+        )
         self.team_sizes = team_sizes
         self.hold_goal = hold_goal
-        self._compiled: dict[tuple[int, int], Callable] = {}
-        self.traces = 0  # how many times the plan program was traced (one per input shape)
+        self._compiled: dict[tuple[str, int, int], Callable] = {}
+        self.traces = 0  # how many times a program was traced (one per kind and input shape)
 
     def env_params(self, num_robots: int) -> EnvParams:
         if isinstance(self.frontend, Policy):
@@ -135,13 +279,7 @@ class HybridPlanner:
             )
         single = s.ndim == 2
         s, g = (s[None], g[None]) if single else (s, g)
-        n = s.shape[1]
-        if n < 1 or (self.team_sizes is not None and n not in self.team_sizes):
-            raise ValueError(
-                f"the front-end serves teams of {self.team_sizes or 'n >= 1'} robots, got {n}"
-            )
-        params = self.env_params(n)
-        validate_params(params)
+        params = self._team_params(s.shape[1])
         for b in range(s.shape[0]):
             try:
                 validate_scene(s[b], g[b], params)
@@ -149,45 +287,78 @@ class HybridPlanner:
                 raise ValueError(f"scene {b}: {err}" if not single else str(err)) from None
         return s.astype(np.float32), g.astype(np.float32), single
 
-    def _program(self, batch: int, n: int) -> Callable:
-        key = (batch, n)
+    def _team_params(self, n: int) -> EnvParams:
+        if n < 1 or (self.team_sizes is not None and n not in self.team_sizes):
+            raise ValueError(
+                f"the front-end serves teams of {self.team_sizes or 'n >= 1'} robots, got {n}"
+            )
+        params = self.env_params(n)
+        validate_params(params)
+        return params
+
+    def _result(
+        self,
+        params: EnvParams,
+        wp: jax.Array,
+        goals: jax.Array,
+        frontend: dict[str, jax.Array],
+        reached: jax.Array,
+    ) -> PlanResult:
+        """The back-end on waypoints ``[B, N, T+1, 2]``; ``reached [B, T, N]`` after each step."""
+        method, opts = self.backend, self.backend_options
+        total = float(params.dt) * (wp.shape[-2] - 1)
+        metric_times = jnp.asarray(sample_times(total, METRIC_INTERVAL), jnp.float32)
+        dense_times = jnp.asarray(sample_times(total, DENSE_INTERVAL), jnp.float32)
+        traj = qp.smooth(wp, params.dt, method=method, **opts)
+        pts = traj.evaluate(metric_times)  # [B, N, M, 2] on Table V's grid
+        dense = traj.evaluate(dense_times)
+        arrival, ever = _first_arrival(reached)
+        return PlanResult(
+            waypoints=wp,
+            goals=goals,
+            trajectory=traj,
+            frontend=frontend,
+            backend={
+                "cost_comfort": qp.cost_comfort(pts),
+                "cost_smooth": qp.cost_smooth(pts),
+                "cost_energy": qp.cost_energy(pts, METRIC_INTERVAL),
+                "path_length": qp.path_length(pts),
+            },
+            status=traj.status,
+            arrival_step=arrival,
+            reached=ever,
+            min_distance_waypoints=qp.min_pairwise_distance(wp),
+            min_distance_smooth=qp.min_pairwise_distance(dense),
+            dt=float(params.dt),
+            arena_half_size=float(params.arena_half_size),
+            safe_distance=float(params.safe_distance),
+            goal_radius=float(params.goal_radius),
+        )
+
+    def _program(self, kind: str, batch: int, n: int) -> Callable:
+        key = (kind, batch, n)
         if key not in self._compiled:
             params = self.env_params(n)
-            controller = _as_controller(self.frontend, params)
-            method, opts, hold = self.backend, self.backend_options, self.hold_goal
-            total = float(params.dt) * int(params.episode_length)
-            metric_times = jnp.asarray(sample_times(total, METRIC_INTERVAL), jnp.float32)
-            dense_times = jnp.asarray(sample_times(total, DENSE_INTERVAL), jnp.float32)
+            hold = self.hold_goal
 
             def one_scene(start, goal, k):
-                r = rollout(controller, start, goal, params, k)
+                r = rollout(as_controller(self.frontend, params), start, goal, params, k)
                 wp = hold_at_goal(r.pos, r.reached, r.goal) if hold else jnp.swapaxes(r.pos, 0, 1)
-                return wp, episode_metrics(r)
+                return wp, episode_metrics(r), r.reached
 
-            def program(starts, goals, key):
+            def plan(starts, goals, key):
                 self.traces += 1
                 keys = jax.random.split(key, starts.shape[0])
-                wp, fm = jax.vmap(one_scene)(starts, goals, keys)
-                traj = qp.smooth(wp, params.dt, method=method, **opts)
-                pts = traj.evaluate(metric_times)  # [B, N, M, 2] on Table V's grid
-                dense = traj.evaluate(dense_times)
-                return PlanResult(
-                    waypoints=wp,
-                    trajectory=traj,
-                    frontend=fm,
-                    backend={
-                        "cost_comfort": qp.cost_comfort(pts),
-                        "cost_smooth": qp.cost_smooth(pts),
-                        "cost_energy": qp.cost_energy(pts, METRIC_INTERVAL),
-                        "path_length": qp.path_length(pts),
-                    },
-                    status=traj.status,
-                    min_distance_waypoints=qp.min_pairwise_distance(wp),
-                    min_distance_smooth=qp.min_pairwise_distance(dense),
-                    dt=float(params.dt),
-                )
+                wp, fm, reached = jax.vmap(one_scene)(starts, goals, keys)
+                return self._result(params, wp, goals, fm, reached)
 
-            self._compiled[key] = jax.jit(program)
+            def smooth(wp, goals):
+                self.traces += 1
+                d = jnp.linalg.norm(wp[..., 1:, :] - goals[..., None, :], axis=-1)  # [B, N, T]
+                reached = jnp.swapaxes(d < params.goal_radius, -1, -2)
+                return self._result(params, wp, goals, {}, reached)
+
+            self._compiled[key] = jax.jit(plan if kind == "plan" else smooth)
         return self._compiled[key]
 
     def plan(self, starts: Any, goals: Any, key: jax.Array | None = None) -> PlanResult:
@@ -198,7 +369,32 @@ class HybridPlanner:
         """
         s, g, single = self._check(starts, goals)
         key = jax.random.PRNGKey(0) if key is None else key
-        res = self._program(*s.shape[:2])(jnp.asarray(s), jnp.asarray(g), key)
-        if single:
-            res = jax.tree.map(lambda x: x[0], res)
-        return res
+        res = self._program("plan", *s.shape[:2])(jnp.asarray(s), jnp.asarray(g), key)
+        return jax.tree.map(lambda x: x[0], res) if single else res
+
+    def smooth(self, waypoints: Any, goals: Any = None) -> PlanResult:
+        """The back-end alone on waypoints a user already has: ``[N, T+1, 2]`` (one every
+        ``dt`` of the planner's world) or a batch ``[B, N, T+1, 2]``.
+
+        ``goals`` ``[N, 2]`` / ``[B, N, 2]`` (default: each robot's last waypoint) set
+        ``arrival_step`` and ``reached`` (the first waypoint within ``goal_radius``);
+        ``PlanResult.frontend`` is empty. Raises ``ValueError`` naming the argument for a bad
+        shape or non-finite values.
+        """
+        w = np.asarray(waypoints, np.float64)
+        _check_batch("waypoints", w, (None, None, 2))
+        if w.shape[-2] < 2:
+            raise ValueError(f"waypoints needs at least two waypoints, got {w.shape[-2]}")
+        g = w[..., -1, :] if goals is None else np.asarray(goals, np.float64)
+        _check_batch("goals", g, (w.shape[-3], 2))
+        if g.shape != w.shape[:-2] + (2,):
+            raise ValueError(
+                f"goals must be {list(w.shape[:-2]) + [2]} for waypoints {list(w.shape)}, got "
+                f"{list(g.shape)}"
+            )
+        single = w.ndim == 3
+        w, g = (w[None], g[None]) if single else (w, g)
+        self._team_params(w.shape[1])
+        program = self._program("smooth", *w.shape[:2])
+        res = program(jnp.asarray(w, jnp.float32), jnp.asarray(g, jnp.float32))
+        return jax.tree.map(lambda x: x[0], res) if single else res

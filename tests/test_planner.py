@@ -1,4 +1,5 @@
-"""HybridPlanner: team sizes, batching, compile count, decentralization and bad input."""
+"""HybridPlanner: team sizes, batching, compile count, decentralization, the back-end alone
+(``smooth``), saved results, front-ends, and bad input."""
 
 from __future__ import annotations
 
@@ -7,10 +8,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import qp
 from envs import EnvParams, scenarios
+from masac_jax.baselines.orca import WORLD_TUNED, ORCAController
+from masac_jax.evaluate import episode_metrics, rollout
 from masac_jax.networks import Actor
-from masac_jax.orca import ORCAController
-from masac_jax.planner import HybridPlanner, hold_at_goal
+from masac_jax.planner import HybridPlanner, PlanResult, hold_at_goal
 from masac_jax.policy import Policy
 
 OBS = {
@@ -55,21 +58,90 @@ def test_plan_shapes_for_3_6_12_robots(policy, scene):
     assert np.allclose(at_steps, r.waypoints, atol=1e-4)
 
 
-def test_batch_equals_unbatched_and_no_recompile(policy):
-    planner = HybridPlanner(policy)  # the paper's back-end: min_snap_corridor
+@pytest.fixture(scope="module")
+def batch(policy):
+    """The paper's back-end (min_snap_corridor) on 4 random scenes, and its planner."""
+    planner = HybridPlanner(policy)
     keys = jax.random.split(jax.random.PRNGKey(3), 4)
     starts, goals = jax.vmap(lambda k: scenarios.random(k))(keys)
-    batch = planner.plan(starts, goals)
-    assert batch.waypoints.shape == (4, 3, 51, 2)
+    return planner, starts, goals, planner.plan(starts, goals)
+
+
+def test_batch_equals_unbatched_and_no_recompile(batch):
+    planner, starts, goals, res = batch
+    assert res.waypoints.shape == (4, 3, 51, 2)
     assert planner.traces == 1
     one = planner.plan(starts[2], goals[2])
-    assert np.allclose(one.waypoints, batch.waypoints[2], atol=1e-5)
-    assert np.allclose(one.trajectory.coeffs, batch.trajectory.coeffs[2], atol=1e-4)
+    assert np.allclose(one.waypoints, res.waypoints[2], atol=1e-5)
+    assert np.allclose(one.trajectory.coeffs, res.trajectory.coeffs[2], atol=1e-4)
     traces = planner.traces
     planner.plan(starts + 0.01, goals - 0.01)  # same shapes, new values
     assert planner.traces == traces
-    assert bool(np.all(batch.status.converged | batch.status.fallback))
-    assert np.all(np.isfinite(batch.trajectory.coeffs))
+
+
+def test_plan_reports_the_back_ends_own_result(batch):
+    """The trajectories and solver status are qp.smooth's on the planner's waypoints."""
+    _, _, _, res = batch
+    direct = qp.smooth(res.waypoints, 0.1)
+    np.testing.assert_allclose(res.trajectory.coeffs, direct.coeffs, atol=1e-5)
+    for name in ("converged", "fallback", "infeasible"):
+        np.testing.assert_array_equal(getattr(res.status, name), getattr(direct.status, name))
+    assert res.status.converged.shape == (4, 3) and bool(res.status.converged.any())
+    assert np.all(np.isfinite(res.trajectory.coeffs))
+
+
+def test_arrival_matches_the_front_end_metrics(batch):
+    """arrival_step is each robot's term of Table III's total time, and reached all is success."""
+    _, _, goals, res = batch
+    assert res.arrival_step.dtype == jnp.int32
+    np.testing.assert_array_equal(res.arrival_step.sum(-1), res.frontend["total_time"])
+    np.testing.assert_array_equal(res.reached.all(-1), res.frontend["success"] > 0)
+    for b, n in zip(*np.nonzero(np.asarray(res.reached)), strict=True):
+        k = int(res.arrival_step[b, n])
+        d = np.linalg.norm(np.asarray(res.waypoints[b, n, k] - goals[b, n]))
+        assert d < 0.1  # within goal_radius at the arrival step
+        before = np.linalg.norm(np.asarray(res.waypoints[b, n, 1:k] - goals[b, n]), axis=-1)
+        assert np.all(before >= 0.1)  # and not before
+
+
+def test_smooth_equals_the_back_end_half_of_plan(batch):
+    planner, _, goals, res = batch
+    alone = planner.smooth(res.waypoints, goals)
+    np.testing.assert_array_equal(alone.trajectory.coeffs, res.trajectory.coeffs)
+    for k in res.backend:
+        np.testing.assert_array_equal(alone.backend[k], res.backend[k])
+    np.testing.assert_array_equal(alone.arrival_step, res.arrival_step)
+    np.testing.assert_array_equal(alone.reached, res.reached)
+    np.testing.assert_array_equal(alone.min_distance_smooth, res.min_distance_smooth)
+    assert alone.frontend == {}
+    one = planner.smooth(res.waypoints[1])  # one scene; goals default to the last waypoints
+    assert one.waypoints.shape == (3, 51, 2) and bool(one.reached.all())
+
+
+def test_save_and_load_round_trip_exactly(batch, tmp_path):
+    _, _, _, res = batch
+    path = res.save(tmp_path / "plan.json", metadata={"scene": "random"})
+    back = PlanResult.load(path)
+    same = jax.tree.map(
+        lambda a, b: np.asarray(a).dtype == np.asarray(b).dtype and np.array_equal(a, b),
+        res.to_numpy(),
+        back,
+    )
+    assert all(jax.tree.leaves(same))
+    assert (back.dt, back.arena_half_size, back.trajectory.method) == (
+        0.1,
+        1.0,
+        res.trajectory.method,
+    )
+    np.testing.assert_array_equal(
+        back.sample(jnp.linspace(0, 5, 7)), res.sample(jnp.linspace(0, 5, 7))
+    )
+    (tmp_path / "other.json").write_text('{"starts": []}')
+    with pytest.raises(ValueError, match=r"other\.json is not a saved PlanResult"):
+        PlanResult.load(tmp_path / "other.json")
+    (tmp_path / "cut.json").write_text(path.read_text()[:100])
+    with pytest.raises(ValueError, match=r"cut\.json is not a saved PlanResult: invalid JSON"):
+        PlanResult.load(tmp_path / "cut.json")
 
 
 def test_decentralized_execution(policy):
@@ -99,12 +171,44 @@ def test_hold_at_goal():
     assert np.allclose(wp[0, :, 0], [0.0, 0.5, 0.95, 0.975])
 
 
-def test_orca_frontend_runs():
-    params = EnvParams()
-    planner = HybridPlanner(ORCAController(params), backend="cubic_spline")
-    r = planner.plan(*scenarios.crossing())
-    assert r.waypoints.shape == (3, 51, 2)
-    assert np.all(np.isfinite(r.trajectory.coeffs))
+def test_orca_frontend_waypoints_are_its_rollout():
+    """With ORCA as the front-end, the waypoints are ORCA's own world rollout up to each robot's
+    arrival (WORLD_TUNED resolves the crossing scene within 100 steps, without collisions)."""
+    params = EnvParams(episode_length=100)
+    ctrl = ORCAController(params, **WORLD_TUNED)
+    planner = HybridPlanner(ctrl, backend="cubic_spline", env={"episode_length": 100})
+    starts, goals = scenarios.crossing()
+    res = planner.plan(starts, goals)
+    r = rollout(ctrl.controller, starts, goals, params, jax.random.PRNGKey(0))
+    assert bool(res.reached.all())
+    for i, k in enumerate(np.asarray(res.arrival_step)):
+        np.testing.assert_allclose(res.waypoints[i, : k + 1], r.pos[: k + 1, i], atol=1e-6)
+    want = episode_metrics(r)
+    for name in ("success", "total_time", "total_distance", "collisions"):
+        np.testing.assert_allclose(res.frontend[name], want[name], rtol=1e-6)
+    assert float(res.frontend["collisions"]) == 0
+    assert float(res.min_distance_waypoints) >= params.safe_distance
+
+
+def test_frontends_by_name():
+    planner = HybridPlanner("scripted", backend="polyline")
+    res = planner.plan(*scenarios.crossing())
+    assert bool(res.reached.all())
+    with pytest.raises(ValueError, match=r"unknown front-end 'bezier'"):
+        HybridPlanner("bezier")
+    with pytest.raises(TypeError, match="frontend must be a Policy"):
+        HybridPlanner(3.0, backend="polyline").plan(*scenarios.crossing())
+
+
+def test_unknown_backend_option_raises_qp_smooths_error(policy):
+    with pytest.raises(ValueError) as ours:
+        HybridPlanner(policy, backend_options={"half_lenght": 0.05})
+    with pytest.raises(ValueError) as theirs:
+        qp.smooth(np.zeros((5, 2), np.float32), 0.1, half_lenght=0.05)
+    assert str(ours.value) == str(theirs.value)
+    assert "'half_lenght'" in str(ours.value)
+    with pytest.raises(ValueError, match="order must be"):
+        HybridPlanner(policy, backend_options={"order": 9})
 
 
 @pytest.mark.parametrize(
@@ -146,3 +250,17 @@ def test_bad_batch_names_scene_and_team_size(policy):
         planner.plan(*scenarios.one_sided())
     with pytest.raises(ValueError, match="backend must be one of"):
         HybridPlanner(policy, backend="bezier")
+
+
+@pytest.mark.parametrize(
+    ("waypoints", "goals", "match"),
+    [
+        (np.zeros((3, 51)), None, r"waypoints must be \[n, n, 2\]"),
+        (np.full((3, 51, 2), np.nan), None, "waypoints must be finite"),
+        (np.zeros((3, 1, 2)), None, "at least two waypoints"),
+        (np.zeros((3, 51, 2)), np.zeros((4, 2)), r"goals must be \[3, 2\]"),
+    ],
+)
+def test_smooth_bad_input(policy, waypoints, goals, match):
+    with pytest.raises(ValueError, match=match):
+        HybridPlanner(policy, backend="polyline").smooth(waypoints, goals)

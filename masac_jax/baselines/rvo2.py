@@ -1,9 +1,11 @@
-"""Optimal reciprocal collision avoidance (ORCA), a pure-JAX port of RVO2 2.0.3.
+"""Optimal reciprocal collision avoidance (ORCA), a pure-JAX port of RVO2 2.0.3 (no world).
 
-This is the paper's "ideal" baseline (Section IV): every robot knows the position and velocity of
-every other robot (perfect sensing) and all robots run the same reciprocal rule. The port follows
-RVO2's ``Agent::computeNewVelocity`` and its ``linearProgram1/2/3`` line by line, in float32 and in
-the same operation order (RVO2 divides a vector by multiplying with the reciprocal; so does this):
+This is the core of the paper's "ideal" baseline (Section IV): every robot knows the position and
+velocity of every other robot (perfect sensing) and all robots run the same reciprocal rule. It
+needs nothing but JAX: :mod:`masac_jax.baselines.orca` adapts it to the project's world. The port
+follows RVO2's ``Agent::computeNewVelocity`` and its ``linearProgram1/2/3`` line by line, in
+float32 and in the same operation order (RVO2 divides a vector by multiplying with the
+reciprocal; so does this):
 
 - each neighbour contributes one ORCA half-plane, built from the truncated velocity obstacle (the
   cut-off circle of radius ``2 r / tau`` around ``p_rel / tau`` and the two legs), or, when the two
@@ -19,40 +21,34 @@ reports them for teams of up to ten robots (one leaf): by squared distance, ties
 over a fixed number of line slots with masks), the per-robot computation is vectorized with
 ``vmap``, and everything can be batched over scenes with a further ``vmap`` and jitted.
 
-Two ways to use it:
-
-- ``holonomic``: velocities are set directly, ``p <- p + v dt``, exactly RVO2's ``doStep``;
-  :func:`holonomic_step` and :func:`rollout_holonomic`.
-- ``world``: the ORCA velocity is tracked in the project's double-integrator world by an
-  acceleration command inside the action bounds; :class:`ORCAController` is a drop-in for a learned
-  policy in a rollout loop and :func:`rollout_world` runs one episode.
+Holonomic robots, RVO2's own model: velocities are set directly, ``p <- p + v dt``, exactly RVO2's
+``doStep`` (:func:`holonomic_step`, :func:`rollout_holonomic`).
 
 The preferred velocity follows RVO2's examples (``Circle.cc``): the goal vector, shortened to
 ``pref_speed`` (default ``max_speed``) when longer; with ``goal_gain = 1`` the vector itself, in
 m/s, when shorter.
 
 Exactly symmetric scenes deadlock, as in RVO2: the reciprocal rule keeps every velocity on the
-symmetry axis, so the robots of ``circle_swap`` (zero jitter, 3 or more robots) meet in a ring at
-the centre and stop, and the mirror-symmetric ``crossing`` scene stalls. ``symmetry_breaking``
-adds the usual perturbation of the preferred velocity (RVO2's ``Blocks.cc``: random, 1e-4 m/s; or
-a deterministic lean to the right). How much is needed depends on the scene: the 4-robot swap with
-``time_horizon = 0.5`` resolves with 1e-3 (right) or 1e-2 (random); with longer horizons the ring
-jam is a stable local minimum that no small perturbation undoes.
+symmetry axis, so the robots of an exact circle swap (3 or more robots) meet in a ring at the
+centre and stop. ``symmetry_breaking`` adds the usual perturbation of the preferred velocity
+(RVO2's ``Blocks.cc``: random, 1e-4 m/s; or a deterministic lean to the right). How much is
+needed depends on the scene: the 4-robot swap with ``time_horizon = 0.5`` resolves with 1e-3
+(right) or 1e-2 (random); with longer horizons the ring jam is a stable local minimum that no
+small perturbation undoes.
 
 Precision: jitted on CPU, XLA contracts multiply-adds into FMA, so results differ from RVO2 by a
-few ulp (step-for-step velocities agree to ~1e-6; in rare ill-conditioned ``linearProgram3``
-cases the velocity moves by up to ~1e-3 at an equal objective). Without FMA
-(``XLA_FLAGS=--xla_cpu_max_isa=AVX``) the port reproduces RVO2 bit for bit.
+few ulp; the tests hold step-for-step velocities to 1e-4 of RVO2's (in rare ill-conditioned
+``linearProgram3`` cases the velocity moves by up to ~1e-3 at an equal objective). Without FMA
+(``XLA_FLAGS=--xla_cpu_max_isa=AVX``) the port reproduces RVO2 bit for bit (tested).
 
 Example::
 
     import jax.numpy as jnp
-    from envs import scenarios
-    from masac_jax.orca import ORCAConfig, rollout_holonomic
+    from masac_jax.baselines.rvo2 import ORCAConfig, rollout_holonomic
 
-    starts, goals = scenarios.crossing()
+    starts = jnp.array([[-0.7, -0.5], [0.7, -0.5], [0.0, 0.75]])
     cfg = ORCAConfig(radius=0.15, max_speed=1.0, time_horizon=2.0, time_step=0.1)
-    traj = rollout_holonomic(starts, goals, cfg, num_steps=50)  # traj.pos [51, 3, 2]
+    traj = rollout_holonomic(starts, -starts, cfg, num_steps=50)  # traj.pos [51, 3, 2]
 """
 
 from __future__ import annotations
@@ -66,16 +62,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import EnvParams, EnvState, MultiRobotEnv
-
 __all__ = [
     "RVO_EPSILON",
-    "WORLD_TUNED",
     "HolonomicRollout",
     "ORCAConfig",
-    "ORCAController",
     "ORCASolution",
-    "WorldRollout",
     "holonomic_step",
     "linear_program2",
     "linear_program3",
@@ -84,9 +75,6 @@ __all__ = [
     "orca_velocities",
     "preferred_velocity",
     "rollout_holonomic",
-    "rollout_world",
-    "world_action",
-    "world_config",
 ]
 
 RVO_EPSILON = 1e-5
@@ -534,142 +522,4 @@ def rollout_holonomic(
     _, (p, v, pref) = jax.lax.scan(step, (pos0, vel0), keys)
     return HolonomicRollout(
         pos=jnp.concatenate([pos0[None], p]), vel=jnp.concatenate([vel0[None], v]), pref_vel=pref
-    )
-
-
-# --------------------------------------------------------------------------- world mode
-def _concrete_float(params: EnvParams, name: str) -> float:
-    value = getattr(params, name)
-    if isinstance(value, jax.core.Tracer):
-        raise TypeError(f"world_config needs concrete EnvParams; EnvParams.{name} is traced")
-    return float(value)
-
-
-WORLD_TUNED: dict[str, float] = {
-    "margin": 0.02,
-    "time_horizon": 1.0,
-    "goal_gain": 2.0,
-    "symmetry_breaking": 0.01,
-}
-"""Keyword settings for :func:`world_config` / :class:`ORCAController` that work better in the
-double-integrator world than the plain defaults: a 2 cm radius margin absorbs the tracking lag
-(no pair closer than ``safe_distance`` in 300 steps of crossing, one_sided(6) or bilateral(12),
-nor in 150 steps of 100 random 3-robot scenes; the defaults give 3, 36, 16 and 1 such pair-steps),
-a 1 s horizon and goal gain 2 arrive sooner, and the right-hand symmetry breaking resolves the
-mirror-symmetric crossing scene (step 58 against 170). Use as
-``ORCAController(params, **WORLD_TUNED)``. Chosen on random scenes from seed 2024."""
-
-
-def world_config(params: EnvParams, margin: float = 0.0, **overrides: Any) -> ORCAConfig:
-    """ORCA parameters for the project's world: ``radius = safe_distance / 2 + margin``,
-    ``max_speed`` the speed the world reaches under full acceleration along an axis,
-    ``max_accel dt / damping`` (capped by ``EnvParams.max_speed``), ``time_step = dt``.
-    Any :class:`ORCAConfig` field can be overridden by keyword."""
-    safe = _concrete_float(params, "safe_distance")
-    dt = _concrete_float(params, "dt")
-    damping = _concrete_float(params, "damping")
-    reach = _concrete_float(params, "max_accel") * dt / damping if damping > 0 else math.inf
-    margin = float(margin)
-    if not math.isfinite(margin):
-        raise ValueError(f"world_config: margin must be finite, got {margin!r}")
-    if safe / 2 + margin <= 0:
-        raise ValueError(
-            f"world_config: radius = safe_distance / 2 + margin = {safe / 2 + margin!r} must be "
-            f"> 0 (margin must be > {-safe / 2!r})"
-        )
-    fields = dict(
-        radius=safe / 2 + margin,
-        max_speed=min(_concrete_float(params, "max_speed"), reach),
-        time_step=dt,
-    )
-    fields.update(overrides)
-    return ORCAConfig(**fields)
-
-
-def world_action(
-    state: EnvState, params: EnvParams, config: ORCAConfig, key: jax.Array | None = None
-) -> jax.Array:
-    """The action ``[N, 2]`` in ``[-1, 1]`` that tracks the ORCA velocity in the world:
-    ``clip((v_orca - (1 - damping) v) / (dt max_accel), -1, 1)`` per axis."""
-    pref = _preferred_velocity(state.pos, state.goal, config, key)
-    v_orca = _orca_velocities(state.pos, state.vel, pref, config)
-    a = (v_orca - (1.0 - params.damping) * state.vel) / (params.dt * params.max_accel)
-    return jnp.clip(a, -1.0, 1.0)
-
-
-class ORCAController:
-    """Perfect-sensing ORCA as a drop-in for a learned front-end in the world.
-
-    ``controller(key, obs, state, params) -> action [n_robots, 2]`` (unbatched; vmap for a batch):
-    ``obs`` is ignored, the full ``state`` is read. The ORCA parameters come from
-    :func:`world_config` on the ``params`` given here (``margin`` and keyword overrides are
-    passed on) unless ``config`` is given; the tracking law uses the ``params`` of the call.
-    The key is used only by ``symmetry_mode="random"``.
-    """
-
-    def __init__(
-        self,
-        params: EnvParams,
-        config: ORCAConfig | None = None,
-        margin: float = 0.0,
-        **overrides: Any,
-    ):
-        if config is not None and (overrides or margin):
-            raise ValueError("ORCAController: pass either config or margin/overrides, not both")
-        self.params = params
-        self.config = config if config is not None else world_config(params, margin, **overrides)
-
-    def __call__(
-        self, key: jax.Array, obs: jax.Array, state: EnvState, params: EnvParams
-    ) -> jax.Array:
-        del obs
-        return world_action(state, params, self.config, key)
-
-    def __repr__(self) -> str:
-        return f"ORCAController({self.config})"
-
-
-class WorldRollout(NamedTuple):
-    pos: jax.Array  # [T + 1, N, 2] positions, the start first
-    vel: jax.Array  # [T + 1, N, 2]
-    action: jax.Array  # [T, N, 2]
-    reached: jax.Array  # [T, N] within goal_radius after each step
-    collision_pairs: jax.Array  # [T] robot pairs closer than safe_distance after each step
-    min_distance: jax.Array  # [T] smallest pairwise centre distance after each step
-
-
-def rollout_world(
-    controller: Any,
-    starts: jax.Array,
-    goals: jax.Array,
-    params: EnvParams,
-    num_steps: int | None = None,
-    key: jax.Array | None = None,
-) -> WorldRollout:
-    """One episode of ``controller(key, obs, state, params)`` in the world (``step_env``, no
-    auto-reset), ``num_steps`` steps (default ``params.episode_length``). Jit-able, vmap-able
-    over ``starts``/``goals``/``key``."""
-    env = MultiRobotEnv()
-    t = params.episode_length if num_steps is None else num_steps
-    if not isinstance(t, int) or t < 0:
-        raise ValueError(f"num_steps must be an int >= 0, got {t!r}")
-    key = jax.random.key(0) if key is None else key
-    obs, state = env.reset_to(starts, goals, params)
-
-    def step(carry, k):
-        obs, state = carry
-        ka, ks = jax.random.split(k)
-        action = controller(ka, obs, state, params)
-        obs, new, _, _, _, info = env.step_env(ks, state, action, params)
-        out = (new.pos, new.vel, action, info["reached"], info["collision_pairs"])
-        return (obs, new), out + (info["min_distance"],)
-
-    _, (p, v, a, reached, pairs, dmin) = jax.lax.scan(step, (obs, state), jax.random.split(key, t))
-    return WorldRollout(
-        pos=jnp.concatenate([state.pos[None], p]),
-        vel=jnp.concatenate([state.vel[None], v]),
-        action=a,
-        reached=reached,
-        collision_pairs=pairs,
-        min_distance=dmin,
     )

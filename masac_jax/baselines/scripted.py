@@ -1,8 +1,8 @@
 """A hand-written decentralized policy: goal seeking with short-range repulsion.
 
-It reads only a robot's local observation (Eq. (11)), so it is a drop-in front-end wherever a
-learned policy goes. It is a reference for tests, demos and the back-end until a policy is trained,
-not a competitive planner.
+It reads only a robot's own observation (Eq. (11)), so it is a drop-in front-end wherever a
+learned policy goes (``controller(key, obs, state)``, like ``Policy.controller``). It is a
+reference for tests, demos and the back-end, not a competitive planner.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from envs import EnvParams, obs_layout
+from envs import EnvParams, EnvState, obs_layout
 
 __all__ = ["ScriptedPolicy"]
 
@@ -59,3 +59,8 @@ class ScriptedPolicy:
         p = self.params
         accel = (v_des - (1.0 - p.damping) * vel) / (p.dt * p.max_accel)
         return jnp.clip(accel, -1.0, 1.0)
+
+    def controller(self, key: jax.Array, obs: jax.Array, state: EnvState) -> jax.Array:
+        """Rollout controller: the action from each robot's own observation."""
+        del state
+        return self.act(obs, key)

@@ -1,0 +1,310 @@
+"""The evaluation: methods x cases, each method rolled out once per case, into one results dict.
+
+Every method runs in the same world (``envs``) with the same scenes and the same reward (Eq. (13)
+with the case's weights), through the one rollout loop ``masac_jax.evaluate.rollout``, so the rows
+are comparable. The same rollouts give Table III's metrics, the figures' paths and, held at the
+goal, the waypoints that Table V smooths with each back-end (``HybridPlanner.smooth``). Methods
+and cases are data: a learned baseline is one more ``Method``, a team size one more ``Case``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from experiments.cases import Case, env_overrides, scene_batch
+from experiments.paper import METHOD_NAMES, NOT_IMPLEMENTED
+from experiments.reference import reference_summary
+
+__all__ = [
+    "Episodes",
+    "Method",
+    "check_run_dir",
+    "evaluate_methods",
+    "evaluate_seeds",
+    "make_methods",
+    "smooth_with_backends",
+    "summarize",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """One row of the tables."""
+
+    name: str
+    """Key of the method in the results (``masac``, ``orca``, ...)."""
+    label: str
+    """Row label of the tables."""
+    frontend: Any = None
+    """The front-end (see ``masac_jax.frontends``); ``None``: not implemented yet, an empty row."""
+
+    @property
+    def implemented(self) -> bool:
+        return self.frontend is not None
+
+
+@dataclasses.dataclass(frozen=True)
+class Episodes:
+    """One method's rollouts of one case, on the host."""
+
+    starts: np.ndarray
+    """``[E, N, 2]``"""
+    goals: np.ndarray
+    """``[E, N, 2]``"""
+    pos: np.ndarray
+    """``[E, T+1, N, 2]`` positions, the start first."""
+    reached: np.ndarray
+    """``[E, T, N]`` within ``goal_radius`` after each step."""
+    min_distance: np.ndarray
+    """``[E, T]`` smallest pairwise distance after each step."""
+    metrics: dict[str, np.ndarray]
+    """``masac_jax.evaluate.episode_metrics`` of every episode, each ``[E]``."""
+
+
+def make_methods(
+    names: Sequence[str], masac: tuple[Any, str] | None, params: Any = None
+) -> list[Method]:
+    """Methods by name: ``masac`` is the given ``(front-end, label)``; a name of
+    ``masac_jax.frontends.FRONTENDS`` is that front-end, built for the world ``params``; a name
+    of ``paper.NOT_IMPLEMENTED`` an empty row. Raises ``ValueError`` for any other name, listing
+    the valid ones."""
+    from masac_jax.frontends import FRONTENDS, load_frontend
+
+    valid = ("masac",) + tuple(n for n in FRONTENDS if n != "pretrained") + NOT_IMPLEMENTED
+    out = []
+    for name in names:
+        if name == "masac":
+            if masac is None:
+                raise ValueError("method 'masac' needs a MASAC front-end")
+            out.append(Method(name, masac[1], masac[0]))
+        elif name in FRONTENDS and name != "pretrained":
+            frontend, label = load_frontend(name, params)
+            out.append(Method(name, label, frontend))
+        elif name in NOT_IMPLEMENTED:
+            out.append(Method(name, METHOD_NAMES[name]))
+        else:
+            raise ValueError(f"unknown method {name!r}; valid: {list(valid)}")
+    return out
+
+
+def _rollout_keys(episodes: int) -> jax.Array:
+    """The rollout keys of ``masac_jax.evaluate.evaluate``."""
+    from masac_jax.evaluate import EVAL_SEED
+
+    return jax.random.split(jax.random.PRNGKey(EVAL_SEED + 1), episodes)
+
+
+def _episodes_fn(controller, params):
+    """``(starts, goals, keys) -> (Rollout, metrics)`` batched over episodes."""
+    from masac_jax.evaluate import episode_metrics, rollout
+
+    def run(starts, goals, keys):
+        r = jax.vmap(lambda s, g, k: rollout(controller, s, g, params, k))(starts, goals, keys)
+        return r, jax.vmap(episode_metrics)(r)
+
+    return run
+
+
+def run_episodes(method: Method, case: Case) -> Episodes:
+    """``method`` on every scene of ``case``, in one jitted program."""
+    from masac_jax.frontends import as_controller
+
+    starts, goals = scene_batch(case)
+    run = _episodes_fn(as_controller(method.frontend, case.params), case.params)
+    r, m = jax.jit(run)(starts, goals, _rollout_keys(case.episodes))
+    r, m = jax.tree.map(np.asarray, (r, m))
+    return Episodes(starts, goals, r.pos, r.reached, r.min_distance, m)
+
+
+def _first_arrival(reached: np.ndarray) -> np.ndarray:
+    """Steps to first arrival ``[..., N]`` of ``reached [..., T, N]`` (``T`` if never)."""
+    t = reached.shape[-2]
+    return np.where(reached.any(-2), reached.argmax(-2) + 1, t)
+
+
+def summarize(ep: Episodes) -> dict[str, Any]:
+    """Table III's aggregates of one method on one case, and episode 0 for the figures."""
+    m = ep.metrics
+    n = ep.pos.shape[-2]
+    k = int(np.argmin(ep.min_distance[0])) + 1
+    return {
+        "success": float(np.mean(m["success"])),
+        "reached_fraction": float(np.mean(m["reached_fraction"])),
+        "total_distance": float(np.mean(m["total_distance"])),
+        "total_time": float(np.mean(m["total_time"])),
+        "average_time": float(np.mean(m["total_time"])) / n,
+        "total_reward": float(np.mean(m["total_reward"])),
+        "collisions": float(np.sum(m["collisions"])),
+        "collision_episodes": float(np.mean(m["collision_episode"])),
+        "min_distance": float(np.min(m["min_distance"])),
+        "mean_min_distance": float(np.mean(m["min_distance"])),
+        "episodes": int(np.size(m["success"])),
+        "example": {
+            "success": bool(m["success"][0]),
+            "reached": int(ep.reached[0].any(0).sum()),
+            "collisions": float(m["collisions"][0]),
+            "min_distance": float(m["min_distance"][0]),
+            "min_distance_step": k,
+            "first_reach_step": _first_arrival(ep.reached[0]).tolist(),
+        },
+    }
+
+
+def evaluate_methods(
+    methods: Sequence[Method], cases: Sequence[Case], cache: dict | None = None
+) -> tuple[dict[str, Any], dict[tuple[str, str], Episodes]]:
+    """Every implemented method on every case: ``({case name: entry}, rollouts)``.
+
+    An entry holds the case's settings, the straight-line reference and each method's summary;
+    ``rollouts[(case name, method name)]`` the ``Episodes``. ``cache`` (a dict, updated) reuses
+    rollouts of a case and method evaluated before. Raises ``ValueError`` for two different cases
+    of one name.
+    """
+    cache = {} if cache is None else cache
+    out: dict[str, Any] = {}
+    seen: dict[str, Case] = {}
+    for case in cases:
+        if seen.setdefault(case.name, case) != case:
+            raise ValueError(f"two different cases are named {case.name!r}")
+        starts, goals = scene_batch(case)
+        entry = {
+            **case.describe(),
+            "reference": reference_summary(starts, goals, case.params),
+            "methods": {},
+        }
+        for method in methods:
+            if not method.implemented:
+                continue
+            key = (case.name, method.name)
+            if key not in cache:
+                cache[key] = run_episodes(method, case)
+            entry["methods"][method.name] = summarize(cache[key])
+        out[case.name] = entry
+    return out, cache
+
+
+def check_run_dir(run_dir: Path) -> int:
+    """Number of seeds of a training run directory; ``FileNotFoundError`` saying what to run
+    when it cannot be evaluated."""
+    from masac_jax.checkpoint import Checkpointer
+
+    hint = f"train one with `python -m experiments.train --seeds S --out {run_dir}`"
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"--runs {run_dir}: no such directory ({hint})")
+    cfg = run_dir / "config.json"
+    if not cfg.exists():
+        raise FileNotFoundError(
+            f"--runs {run_dir} is not a training run directory: no config.json ({hint})"
+        )
+    ck_dir = run_dir / "checkpoints"
+    steps = []
+    if ck_dir.is_dir():
+        with Checkpointer(ck_dir) as ck:
+            steps = ck.steps()
+    if not steps:
+        raise FileNotFoundError(
+            f"--runs {run_dir} has no checkpoints (looked in {ck_dir}): the run was stopped "
+            f"before its first checkpoint; resume it with `python -m experiments.train --resume "
+            f"--out {run_dir}` or pass a finished run"
+        )
+    return int(json.loads(cfg.read_text())["num_seeds"])
+
+
+def evaluate_seeds(run_dir: Path, seeds: int, cases: Sequence[Case]) -> dict[str, Any]:
+    """Every seed of a training run on each case, vmapped over seeds: per case, each seed's
+    summary and the spread (mean, std, min, max) over seeds."""
+    from masac_jax.frontends import as_controller
+    from masac_jax.policy import Policy, load_policy
+
+    pols = [load_policy(run_dir, seed=s) for s in range(seeds)]
+    p0 = pols[0]
+    stacked = jax.tree.map(lambda *xs: np.stack(xs), *[p.actor_params for p in pols])
+    out: dict[str, Any] = {}
+    for case in cases:
+        starts, goals = scene_batch(case)
+        keys = _rollout_keys(case.episodes)
+
+        def one(actor_params, case=case, starts=starts, goals=goals, keys=keys):
+            pol = Policy(
+                actor_params, p0.actor_hidden, p0.obs_params, p0.log_std_min, p0.log_std_max
+            )
+            return _episodes_fn(as_controller(pol, case.params), case.params)(starts, goals, keys)
+
+        r, m = jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(stacked))
+        per_seed = [
+            summarize(
+                Episodes(
+                    starts,
+                    goals,
+                    r.pos[s],
+                    r.reached[s],
+                    r.min_distance[s],
+                    {k: v[s] for k, v in m.items()},
+                )
+            )
+            for s in range(seeds)
+        ]
+        numeric = [k for k, v in per_seed[0].items() if isinstance(v, int | float)]
+        spread = {}
+        for k in numeric:
+            vals = np.array([row[k] for row in per_seed], np.float64)
+            spread[k] = {
+                "mean": float(vals.mean()),
+                "std": float(vals.std()),
+                "min": float(vals.min()),
+                "max": float(vals.max()),
+            }
+        out[case.name] = {
+            "run_dir": str(run_dir),
+            "seeds": seeds,
+            "chunk": p0.info.get("chunk"),
+            "per_seed": per_seed,
+            "spread": spread,
+        }
+    return out
+
+
+def smooth_with_backends(
+    method: Method,
+    cases: Sequence[Case],
+    rollouts: dict[tuple[str, str], Episodes],
+    backends: Sequence[str],
+    backend_options: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Table V: each back-end on ``method``'s waypoints (its rollouts of each case, held at the
+    goal once reached), smoothed by ``HybridPlanner.smooth``: per case and back-end, the means of
+    the metrics over robots and scenes, the separations and the solver's record."""
+    from masac_jax.planner import HybridPlanner, hold_at_goal
+
+    out: dict[str, Any] = {}
+    for case in cases:
+        ep = rollouts[(case.name, method.name)]
+        wp = np.asarray(jax.jit(jax.vmap(hold_at_goal))(ep.pos, ep.reached, ep.goals))
+        rows = {}
+        for b in backends:
+            planner = HybridPlanner(
+                method.frontend,
+                backend=b,
+                backend_options=backend_options,
+                env=env_overrides(case.params),
+            )
+            res = planner.smooth(wp, ep.goals).to_numpy()
+            row = {k: float(v.mean()) for k, v in res.backend.items()}
+            row.update(
+                min_distance_smooth=float(res.min_distance_smooth.min()),
+                min_distance_waypoints=float(res.min_distance_waypoints.min()),
+                converged=float(res.status.converged.mean()),
+                fallbacks=int(res.status.fallback.sum()),
+                trajectories=int(res.status.fallback.size),
+                max_violation=float(res.status.max_violation.max()),
+            )
+            rows[b] = row
+        out[case.name] = {**case.describe(), "backends": rows}
+    return out

@@ -1,0 +1,384 @@
+"""Markdown tables of an evaluation's results, and the README's results tables regenerated.
+
+    python -m experiments.report                      # the committed results as markdown
+    python -m experiments.report out/eval/results.json
+    python -m experiments.report --readme             # rewrite the tables in README.md and docs/
+    python -m experiments.report --check              # exit 1 if any of them is stale
+
+Every results table of ``README.md`` and ``docs/*.md`` stands between ``<!-- table:NAME -->``
+and ``<!-- /table:NAME -->`` and is rendered by ``TABLES[NAME]`` from the committed results file
+``RESULTS`` (written by ``python -m experiments.evaluate --out docs/results/evaluate``), so no
+number is copied by hand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from experiments.paper import (
+    BACKEND_LABELS,
+    METHOD_NAMES,
+    PAPER_TABLE_III,
+    PAPER_TABLE_III_COLUMNS,
+    PAPER_TABLE_V,
+    PAPER_TABLE_V_COLUMNS,
+)
+
+__all__ = [
+    "DOCUMENTS",
+    "RESULTS",
+    "TABLES",
+    "main",
+    "render_document",
+    "stale_tables",
+    "tables_markdown",
+]
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "docs" / "results" / "evaluate" / "results.json"
+"""The committed evaluation results the documents' tables come from."""
+DOCUMENTS = (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")))
+"""The documents whose marked tables ``--readme`` rewrites."""
+_MARKER = re.compile(
+    r"(<!-- table:(?P<name>[a-z0-9_]+) -->\n)(?P<body>.*?)(<!-- /table:(?P=name) -->)", re.S
+)
+
+
+def _pm(sp: dict[str, float], fmt: str = ".3f", scale: float = 1.0) -> str:
+    return f"{sp['mean'] * scale:{fmt}} ± {sp['std'] * scale:{fmt}}"
+
+
+def _count(x: float) -> str:
+    """A count that may be a mean over episodes: ``6`` or ``5.5``."""
+    return f"{x:.0f}" if abs(x - round(x)) < 1e-4 else f"{x:.1f}"
+
+
+def _caption(case: dict[str, Any]) -> str:
+    n, t, e = case["num_robots"], case["episode_length"], case["episodes"]
+    if case["scene_set"] == "random":
+        scenes = f"{e} random {n}-robot scenes"
+    else:
+        scenes = f"{case['scene_set']}({n}), {e} episode{'s' if e > 1 else ''}"
+        if case["jitter"]:
+            scenes += f" jittered by {case['jitter']} m"
+    return f"{scenes}, arena half-size {case['arena_half_size']} m, {t}-step episodes"
+
+
+def _rows(res: dict[str, Any], case_name: str):
+    """``(label, metrics or None)`` per method, in the results' order."""
+    case = res["cases"][case_name]
+    for name, m in res["methods"].items():
+        yield m["label"], case["methods"].get(name) if m["implemented"] else None
+
+
+def table3_md(res: dict[str, Any]) -> str:
+    """Table III for every random-scene case: one row per method, the spread over a training
+    run's seeds, and the straight-line reference."""
+    out = []
+    for name in res["sections"]["table3"]:
+        case = res["cases"][name]
+        out += [
+            f"**{_caption(case)}**",
+            "",
+            "| Method | Avg total distance (m) | Avg total time (steps) | Avg total reward | "
+            "Collisions: pair-steps (episodes with any) | Success | Min distance (m) |",
+            "|---|---:|---:|---:|---:|---:|---:|",
+        ]
+        for label, m in _rows(res, name):
+            if m is None:
+                out.append(f"| {label} | not implemented yet | | | | | |")
+                continue
+            out.append(
+                f"| {label} | {m['total_distance']:.3f} | {m['total_time']:.2f} | "
+                f"{m['total_reward']:.2f} | {m['collisions']:.0f} "
+                f"({100 * m['collision_episodes']:.0f} %) | {100 * m['success']:.1f} % | "
+                f"{m['min_distance']:.3f} |"
+            )
+        seeds = (res.get("seeds") or {}).get(name)
+        if seeds is not None:
+            sp = seeds["spread"]
+            out.append(
+                f"| MASAC, {Path(seeds['run_dir']).name}: mean ± std over {seeds['seeds']} "
+                f"seed(s) | {_pm(sp['total_distance'])} | {_pm(sp['total_time'], '.2f')} | "
+                f"{_pm(sp['total_reward'], '.2f')} | {_pm(sp['collisions'], '.1f')} "
+                f"({_pm(sp['collision_episodes'], '.0f', 100)} %) | "
+                f"{_pm(sp['success'], '.1f', 100)} % | {_pm(sp['min_distance'])} |"
+            )
+        ref = case["reference"]
+        out += [
+            f"| Physical reference: straight line at full acceleration, others ignored | "
+            f"{ref['total_distance']:.3f} | {ref['total_time']:.2f} | - | - | "
+            f"{100 * ref['feasible']:.0f} % feasible | - |",
+            "",
+        ]
+    return "\n".join(out).rstrip()
+
+
+def seeds_md(res: dict[str, Any]) -> str:
+    """Per seed of a training run, on each Table III case."""
+    out = []
+    for name, seeds in (res.get("seeds") or {}).items():
+        out += [
+            f"**{_caption(res['cases'][name])}: each seed of {seeds['run_dir']} (checkpoint "
+            f"chunk {seeds['chunk']})**",
+            "",
+            "| Seed | Avg total distance (m) | Avg total time (steps) | Avg total reward | "
+            "Collisions (episodes with any) | Success | Min distance (m) |",
+            "|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for s, m in enumerate(seeds["per_seed"]):
+            out.append(
+                f"| {s} | {m['total_distance']:.3f} | {m['total_time']:.2f} | "
+                f"{m['total_reward']:.2f} | {m['collisions']:.0f} "
+                f"({100 * m['collision_episodes']:.0f} %) | {100 * m['success']:.1f} % | "
+                f"{m['min_distance']:.3f} |"
+            )
+        out.append("")
+    return "\n".join(out).rstrip() or "No training run was evaluated (`--runs`)."
+
+
+def scenes_md(res: dict[str, Any]) -> str:
+    """The fixed scenes (Fig. 6 and Fig. 7): one table per case."""
+    out = []
+    for name in res["sections"]["scenes"]:
+        case = res["cases"][name]
+        n = case["num_robots"]
+        out += [
+            f"**{_caption(case)}**",
+            "",
+            "| Method | Total distance (m) | Average time (steps) | Robots arrived | Success | "
+            "Collision pair-steps | Min distance (m) |",
+            "|---|---:|---:|---:|---:|---:|---:|",
+        ]
+        for label, m in _rows(res, name):
+            if m is None:
+                out.append(f"| {label} | not implemented yet | | | | | |")
+                continue
+            out.append(
+                f"| {label} | {m['total_distance']:.2f} | {m['average_time']:.1f} | "
+                f"{_count(m['reached_fraction'] * n)}/{n} | {100 * m['success']:.0f} % | "
+                f"{_count(m['collisions'])} | {m['min_distance']:.3f} |"
+            )
+        ref = case["reference"]
+        out += [
+            f"| Straight line at full acceleration, others ignored | "
+            f"{ref['total_distance']:.2f} | {ref['total_time'] / n:.1f} | - | - | - | - |",
+            "",
+        ]
+    return "\n".join(out).rstrip()
+
+
+def table5_md(res: dict[str, Any]) -> str:
+    """Table V: the back-ends on one front-end's waypoints, one table per case."""
+    t5 = res.get("table5")
+    if not t5:
+        return "Table V was not run (its front-end is not among the evaluated methods)."
+    out = []
+    for case in t5["cases"].values():
+        what = "means over robots and scenes" if case["episodes"] > 1 else "means over robots"
+        out += [
+            f"**{t5['label']} waypoints of {_caption(case)} ({what})**",
+            "",
+            "| Method | cost_comfort | cost_smooth | cost_energy | L_distance (m) | "
+            "min distance (m) | QP converged | fallbacks | max violation |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        ]
+        for b, r in case["backends"].items():
+            out.append(
+                f"| {BACKEND_LABELS[b]} | {r['cost_comfort']:.2e} | {r['cost_smooth']:.2f} | "
+                f"{r['cost_energy']:.3g} | {r['path_length']:.3f} | "
+                f"{r['min_distance_smooth']:.3f} | {100 * r['converged']:.0f} % | "
+                f"{r['fallbacks']}/{r['trajectories']} | {r['max_violation']:.3f} |"
+            )
+        first = next(iter(case["backends"].values()))
+        out += [
+            "",
+            f"Front-end waypoints' own minimum distance: {first['min_distance_waypoints']:.3f} m.",
+            "",
+        ]
+    return "\n".join(out).rstrip()
+
+
+def paper_table3_md(res: dict[str, Any] | None = None) -> str:
+    """The paper's Table III as printed."""
+    head = "| Method | " + " | ".join(PAPER_TABLE_III_COLUMNS) + " |"
+    lines = [head, "|---" + "|---:" * len(PAPER_TABLE_III_COLUMNS) + "|"]
+    for k, v in PAPER_TABLE_III.items():
+        lines.append(f"| {METHOD_NAMES[k]} (paper) | " + " | ".join(v) + " |")
+    return "\n".join(lines)
+
+
+def paper_table5_md(res: dict[str, Any] | None = None) -> str:
+    """The paper's Table V as printed."""
+    lines = [
+        "| Method | " + " | ".join(PAPER_TABLE_V_COLUMNS) + " |",
+        "|---" + "|---:" * len(PAPER_TABLE_V_COLUMNS) + "|",
+    ]
+    for b, v in PAPER_TABLE_V.items():
+        lines.append(
+            f"| {BACKEND_LABELS[b]} (paper) | {v[0]:.3e} | {v[1]:.3f} | {v[2]:.3f} | {v[3]:.3f} |"
+        )
+    return "\n".join(lines)
+
+
+TABLES: dict[str, Callable[[dict[str, Any]], str]] = {
+    "table3": table3_md,
+    "seeds": seeds_md,
+    "scenes": scenes_md,
+    "table5": table5_md,
+    "paper_table3": paper_table3_md,
+    "paper_table5": paper_table5_md,
+}
+"""The tables a document can mark, each rendered from the results dict."""
+
+
+def _notes(res: dict[str, Any]) -> str:
+    s = res["settings"]
+    return (
+        "Avg total distance: path length summed over the robots up to each one's first arrival "
+        "(the whole path if it never arrives). Avg total time: steps to first arrival summed "
+        "over the robots (the episode length for a robot that never arrives), averaged over the "
+        f"scenes; one step is {s['dt']} s; average time: the same per robot. Reward: Eq. (13) "
+        "with the world's default weights for every method, summed over robots and steps. "
+        "Collisions: robot-pair-steps closer than safe_distance = "
+        f"{s['safe_distance']} m over all scenes, and in brackets the share of scenes with any. "
+        "Success: every robot within goal_radius at some step. Min distance: the smallest centre "
+        "distance over all scenes.\n\n"
+        "Physical reference: every robot alone drives its straight line from rest at full "
+        "acceleration (the direction scaled so that its larger component saturates the per-axis "
+        "action clip), with the world's damping and speed cap, until it is within goal_radius; "
+        "time capped at the episode length like the metric; distance: straight-line length "
+        "minus goal_radius. 'Feasible': share of scenes where every robot can arrive within the "
+        "episode at all.\n\n"
+        "ORCA runs in the same double-integrator world: its velocity is tracked by an "
+        "acceleration command, and its speed disc is the world's terminal speed under full "
+        f"acceleration along an axis, max_accel dt / damping = {s['orca_speed']:.2f} m/s (a "
+        "policy saturating both axes reaches "
+        f"{s['orca_speed'] * math.sqrt(2):.2f} m/s along a diagonal). WORLD_TUNED = "
+        + ", ".join(f"{k}={v}" for k, v in s["world_tuned"].items())
+        + ".\n\nTable V: metrics per robot trajectory, waypoints held at the goal once reached, "
+        "sampled every r = 0.05 s (Table IV); min distance: smallest pairwise distance of the "
+        "smooth trajectories sampled every 0.01 s; fallbacks: QP results replaced by the "
+        "closed-form minimal snap; max violation: of the safety-zone and dynamic bounds, "
+        "relative to the bound."
+    )
+
+
+def tables_markdown(res: dict[str, Any]) -> str:
+    """The whole report (``tables.md``): every table with its notes."""
+    s = res["settings"]
+    parts = [
+        "# Section IV reproduced: Table III, Fig. 6, Fig. 7, Table V",
+        "",
+        f"Generated by `{s['command']}` in {s['runtime_s']:.0f} s.",
+        "",
+        "## Table III",
+        "",
+        table3_md(res),
+        "",
+        seeds_md(res),
+        "",
+        "The paper's Table III (its own world and reward; not comparable number for number):",
+        "",
+        paper_table3_md(),
+        "",
+        "## The fixed scenes (Fig. 6, Fig. 7)",
+        "",
+        scenes_md(res),
+        "",
+        "## Table V",
+        "",
+        table5_md(res),
+        "",
+        "The paper's Table V (its discretization is not given):",
+        "",
+        paper_table5_md(),
+        "",
+        "## Notes",
+        "",
+        _notes(res),
+    ]
+    return "\n".join(parts) + "\n"
+
+
+def render_document(text: str, res: dict[str, Any], where: str = "document") -> str:
+    """``text`` with every marked table re-rendered from ``res``. Raises ``ValueError`` naming
+    ``where`` for an unknown table name or an unclosed marker."""
+    opened = re.findall(r"<!-- table:([a-z0-9_]+) -->", text)
+    closed = re.findall(r"<!-- /table:([a-z0-9_]+) -->", text)
+    if sorted(opened) != sorted(closed):
+        raise ValueError(f"{where}: unbalanced table markers (opened {opened}, closed {closed})")
+    unknown = sorted(set(opened) - set(TABLES))
+    if unknown:
+        raise ValueError(f"{where}: unknown tables {unknown}; valid: {sorted(TABLES)}")
+    return _MARKER.sub(lambda m: f"{m[1]}{TABLES[m['name']](res)}\n{m[4]}", text)
+
+
+def stale_tables(
+    res: dict[str, Any], documents: tuple[Path, ...] = DOCUMENTS, write: bool = False
+) -> list[str]:
+    """``document: table`` for every marked table that differs from its rendering (rewritten in
+    place when ``write``)."""
+    stale = []
+    for doc in documents:
+        text = doc.read_text()
+        new = render_document(text, res, str(doc))
+        if new != text:
+            old = {m["name"]: m["body"] for m in _MARKER.finditer(text)}
+            for m in _MARKER.finditer(new):
+                if old.get(m["name"]) != m["body"]:
+                    stale.append(
+                        f"{doc.relative_to(ROOT) if doc.is_relative_to(ROOT) else doc}: {m['name']}"
+                    )
+            if write:
+                doc.write_text(new)
+    return stale
+
+
+def main(argv: list[str] | None = None) -> list[str]:
+    ap = argparse.ArgumentParser(
+        prog="python -m experiments.report",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        allow_abbrev=False,
+    )
+    ap.add_argument(
+        "results",
+        nargs="?",
+        type=Path,
+        default=RESULTS,
+        help=f"a results.json of experiments.evaluate (default: {RESULTS.relative_to(ROOT)})",
+    )
+    group = ap.add_mutually_exclusive_group()
+    group.add_argument(
+        "--readme",
+        action="store_true",
+        help="rewrite the marked tables of README.md and docs/*.md from the results",
+    )
+    group.add_argument(
+        "--check",
+        action="store_true",
+        help="exit with status 1, naming them, if any marked table differs from the results",
+    )
+    a = ap.parse_args(argv)
+    res = json.loads(a.results.read_text())
+    if not (a.readme or a.check):
+        print(tables_markdown(res), end="")
+        return []
+    stale = stale_tables(res, write=a.readme)
+    if a.check and stale:
+        raise SystemExit(
+            "stale tables (run `python -m experiments.report --readme`):\n  " + "\n  ".join(stale)
+        )
+    print(f"{'rewrote' if a.readme else 'up to date'}: {', '.join(stale) or 'all tables'}")
+    return stale
+
+
+if __name__ == "__main__":
+    main()
