@@ -1,24 +1,26 @@
 """Exports one seed's actor from a training run as a small, self-contained policy directory.
 
-    python -m experiments.export_policy RUN_DIR [--seed S] [--out masac_jax/pretrained]
+    python -m experiments.export_policy RUN_DIR --out DIR [--seed S] [--step CHUNK]
 
 Writes ``actor_params.npz``, ``policy.json`` and ``eval.json``: the deterministic policy's Table III
 metrics on the 100 held-out random 3-robot scenes and on the one_sided(6) and bilateral(12) scenes.
-The shipped policy was produced by ``python -m experiments.train --preset cpu --seeds 1 --out
-runs/cpu`` followed by this command.
+``--out`` is required, so the shipped policy (``masac_jax/pretrained``) is replaced only when
+asked for by name. The shipped policy was produced by ``python -m experiments.train --preset cpu
+--seeds 1 --out runs/cpu --eval-every-chunks 4`` followed by ``python -m
+experiments.export_policy runs/cpu --step 96 --out masac_jax/pretrained``.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import jax
 
 from envs import scenarios
+from experiments._cli import parser, run_cli
 from masac_jax.evaluate import evaluate
-from masac_jax.policy import PRETRAINED_DIR, Policy, load_policy
+from masac_jax.policy import Policy, load_policy
 
 
 def policy_report(policy: Policy, episodes: int = 100) -> dict:
@@ -36,11 +38,13 @@ def policy_report(policy: Policy, episodes: int = 100) -> dict:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("run_dir", type=Path)
+    ap = parser("export_policy", __doc__)
+    ap.add_argument("run_dir", type=Path, help="a training run directory")
     ap.add_argument("--seed", type=int, default=None, help="default: the best seed of eval.json")
     ap.add_argument("--step", type=int, default=None, help="checkpoint (chunk); default: latest")
-    ap.add_argument("--out", type=Path, default=PRETRAINED_DIR)
+    ap.add_argument(
+        "--out", type=Path, required=True, help="the policy directory to write (required)"
+    )
     args = ap.parse_args(argv)
     policy = load_policy(args.run_dir, args.seed, args.step)
     report = policy_report(policy)
@@ -65,5 +69,10 @@ def main(argv: list[str] | None = None) -> dict:
     return report
 
 
+def cli(argv: list[str] | None = None) -> None:
+    """``main`` for the command line: bad input exits with a one-line message, no traceback."""
+    run_cli(main, argv)
+
+
 if __name__ == "__main__":
-    main()
+    cli()

@@ -1,30 +1,39 @@
 """Multi-seed MASAC training: one jitted, seed-vmapped program; host loop over chunks.
 
-    python -m experiments.train --preset cpu --seeds 4 --out runs/NAME [--resume] [--FIELD VALUE]
+    python -m experiments.train --preset cpu --seeds 4 --out runs/NAME [--FIELD VALUE ...]
+    python -m experiments.train --resume --out runs/NAME     # continue a stopped run
 
-Every ``TrainConfig`` field is a flag (``--help`` lists them; the preset sets the defaults).
-Writes ``config.json``, ``metrics.csv`` (per chunk and seed), ``eval.csv`` (held-out evaluation
-at each checkpoint), ``reward_curve.png``, orbax
-checkpoints under ``checkpoints/`` and ``eval.json``. With several devices the seeds are sharded
-along a ``seed`` mesh axis; across processes, pass ``--coordinator HOST:PORT --num-processes P
---process-id I`` to every process (JAX's multi-controller runtime).
+Every ``TrainConfig`` field is a flag (``--help`` lists them with the run options; the preset sets
+the defaults). Writes ``config.json``, ``metrics.csv`` (per chunk and seed), ``eval.csv`` (held-out
+evaluation at each checkpoint), ``reward_curve.png``, orbax checkpoints under ``checkpoints/`` and
+``eval.json``. ``--resume`` continues the run in ``--out`` with the config of its own
+``config.json``; a flag that changes it is refused, naming the field, except the fields of
+``masac_jax.checkpoint.RESUMABLE_FIELDS``. With several devices the seeds are sharded along a
+``seed`` mesh axis; across processes, pass ``--coordinator HOST:PORT --num-processes P
+--process-id I`` and the same ``--out`` to every process (JAX's multi-controller runtime).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 import math
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
+import tyro
 
-__all__ = ["RunResult", "main", "run"]
+from masac_jax.config import PRESETS, TrainConfig, config_from_dict, config_to_dict
+
+__all__ = ["RunOptions", "RunResult", "cli", "main", "parse", "run"]
+
+PRESET_NAMES = tuple(sorted(PRESETS))
 
 
 @dataclass
@@ -34,40 +43,108 @@ class RunResult:
     out: Path
 
 
-def _parse(argv: list[str]):
-    import tyro
+@dataclass(frozen=True)
+class RunOptions:
+    """How the command runs the training program (not part of the program itself)."""
 
-    from masac_jax.config import PRESETS
+    preset: Literal[PRESET_NAMES] = "cpu"  # type: ignore[valid-type]
+    """The TrainConfig preset that sets every field's default (with --resume: the run's own)."""
+    seeds: int = 1
+    """Seeds trained side by side in one vmapped program (seed s uses key PRNGKey(seed + s))."""
+    out: Path | None = None
+    """Run directory (default: runs/PRESET-TIMESTAMP; required with --resume or processes)."""
+    resume: bool = False
+    """Continue the run in --out from its newest readable checkpoint, with its config.json."""
+    max_chunks: int | None = None
+    """Stop after this many chunks in this invocation (resume later)."""
+    progress: bool = True
+    """Show a progress bar (env-steps/s, return, success)."""
+    coordinator: str | None = None
+    """HOST:PORT of process 0 of a multi-process run (jax.distributed)."""
+    num_processes: int = 1
+    """Processes of a multi-process run; each trains its share of the seeds."""
+    process_id: int = 0
+    """This process's index in a multi-process run, 0 .. num_processes - 1."""
 
-    pre = argparse.ArgumentParser(add_help=False)
-    pre.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
-    pre.add_argument("--seeds", type=int, default=1)
+
+@dataclass(frozen=True)
+class _Args:
+    run: Annotated[RunOptions, tyro.conf.arg(name="")]
+    config: Annotated[TrainConfig, tyro.conf.arg(name="")]
+
+
+def _stored_run(out: Path) -> dict[str, Any]:
+    """The ``config.json`` of a run directory to resume."""
+    path = out / "config.json"
+    if not path.is_file():
+        raise ValueError(
+            f"--resume: {path} does not exist, so there is no run to resume (start one without "
+            "--resume)"
+        )
+    try:
+        meta = json.loads(path.read_text())
+        config_from_dict(meta["config"])
+    except (json.JSONDecodeError, KeyError, TypeError) as err:
+        raise ValueError(f"--resume: {path} is not a run's config.json ({err!r})") from None
+    return meta
+
+
+def parse(argv: list[str]) -> tuple[RunOptions, TrainConfig]:
+    """The run options and the config of a command line.
+
+    Raises ``ValueError`` for ``--resume`` without ``--out``, a run directory without
+    ``config.json``, a flag that changes the resumed run's config (naming the field), ``--seeds``
+    below 1, and ``--num-processes`` above 1 without ``--out``.
+    """
+    from masac_jax.checkpoint import config_mismatch
+
+    pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
+    pre.add_argument("--preset", choices=PRESET_NAMES, default=None)
     pre.add_argument("--out", type=Path, default=None)
     pre.add_argument("--resume", action="store_true")
-    pre.add_argument(
-        "--max-chunks",
-        type=int,
-        default=None,
-        help="stop after this many chunks in this invocation (resume later)",
-    )
-    pre.add_argument("--no-progress", action="store_true")
-    pre.add_argument("--coordinator", default=None, help="HOST:PORT of process 0")
-    pre.add_argument("--num-processes", type=int, default=1)
-    pre.add_argument("--process-id", type=int, default=0)
-    known, rest = pre.parse_known_args(argv)
-    if "-h" in rest or "--help" in rest:
-        print(pre.format_help())
-    config = tyro.cli(
-        type(PRESETS[known.preset]),
-        default=PRESETS[known.preset],
-        args=rest,
+    known, _ = pre.parse_known_args(argv)
+    stored = None
+    if known.resume and not {"-h", "--help"} & set(argv):
+        if known.out is None:
+            raise ValueError("--resume needs --out RUN_DIR, the run directory to continue")
+        stored = _stored_run(known.out)
+        config = config_from_dict(stored["config"])
+        preset = known.preset or stored.get("preset") or "cpu"
+        defaults = RunOptions(preset=preset, seeds=int(stored["num_seeds"]))
+    else:
+        preset = known.preset or "cpu"
+        config, defaults = PRESETS[preset], RunOptions(preset=preset)
+    args = tyro.cli(
+        _Args,
+        default=_Args(defaults, config),
+        args=argv,
         prog="python -m experiments.train",
+        description=__doc__.split("\n\n")[0],
     )
-    if known.seeds < 1:
-        raise SystemExit(f"--seeds must be >= 1, got {known.seeds}")
-    if known.out is None:
-        known.out = Path("runs") / f"{known.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
-    return known, config
+    opts, config = args.run, args.config
+    if opts.seeds < 1:
+        raise ValueError(f"--seeds must be >= 1, got {opts.seeds}")
+    if stored is not None:
+        diff = config_mismatch(stored["config"], config_to_dict(config), source="config.json")
+        if opts.seeds != int(stored["num_seeds"]):
+            diff.append(f"num_seeds (config.json: {stored['num_seeds']}, now: {opts.seeds})")
+        if known.preset and stored.get("preset") not in (None, known.preset):
+            diff.append(f"preset (config.json: {stored['preset']!r}, now: {known.preset!r})")
+        if diff:
+            raise ValueError(
+                f"--resume continues {known.out} with its own config.json; these flags change "
+                f"it: {'; '.join(diff)}"
+            )
+    if opts.out is None:
+        if opts.num_processes > 1:
+            raise ValueError(
+                "--out is required with --num-processes > 1 (every process must write the "
+                "same run directory)"
+            )
+        opts = dataclasses.replace(
+            opts, out=Path("runs") / f"{opts.preset}-{time.strftime('%Y%m%d-%H%M%S')}"
+        )
+    return opts, config
 
 
 def _scalar_rows(metrics: dict[str, np.ndarray], chunk: int, steps_per_s: float, n: int):
@@ -138,8 +215,13 @@ def run(
     resume: bool = False,
     max_chunks: int | None = None,
     progress: bool = True,
+    preset: str | None = None,
 ) -> RunResult:
-    """Trains ``seeds`` seeds of ``config`` into ``out`` (see the module docstring)."""
+    """Trains ``seeds`` seeds of ``config`` into ``out`` (see the module docstring).
+
+    Raises ``ValueError`` when several processes share devices that ``seeds`` is not a multiple
+    of (the seeds could not be split between them).
+    """
     import jax
     import jax.numpy as jnp
     from jax.sharding import NamedSharding
@@ -147,19 +229,28 @@ def run(
     from tqdm import tqdm
 
     from masac_jax.checkpoint import Checkpointer
-    from masac_jax.config import config_to_dict
     from masac_jax.train import make_train
 
     trainer = make_train(config)  # validates before tracing
     out = Path(out).absolute()
-    out.mkdir(parents=True, exist_ok=True)
     cfg_dict = config_to_dict(config)
-    meta = {"config": cfg_dict, "num_seeds": seeds}
+    meta = {"config": cfg_dict, "num_seeds": seeds, "preset": preset}
     lead = jax.process_index() == 0
 
     ndev = jax.device_count()
+    if jax.process_count() > 1 and seeds % ndev:
+        raise ValueError(
+            f"--seeds {seeds} is not a multiple of the {ndev} devices of the "
+            f"{jax.process_count()} processes, so the seeds cannot be split between them; pass "
+            f"a multiple of {ndev}"
+        )
     sharding = None
-    if ndev > 1 and seeds % ndev == 0:
+    if ndev > 1 and seeds % ndev:
+        print(
+            f"--seeds {seeds} is not a multiple of the {ndev} devices: training on one device",
+            file=sys.stderr,
+        )
+    elif ndev > 1:
         mesh = jax.make_mesh((ndev,), ("seed",), axis_types=(jax.sharding.AxisType.Auto,))
         sharding = NamedSharding(mesh, P("seed"))
 
@@ -181,6 +272,7 @@ def run(
     init_fn, warm_fn = vjit(trainer.init), vjit(trainer.warmup)
     chunk_fn, eval_fn = vjit(trainer.chunk), vjit(trainer.evaluate)
 
+    out.mkdir(parents=True, exist_ok=True)
     ckpt = Checkpointer(out / "checkpoints")
     csv_path = out / "metrics.csv"
     logs = (csv_path, out / "eval.csv")
@@ -192,7 +284,7 @@ def run(
             abstract = jax.tree.map(
                 lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sharding), abstract
             )
-        restored = ckpt.restore(abstract, meta)
+        restored = ckpt.restore(abstract, meta, quarantine=True)
         if restored is None:
             print(f"no checkpoint in {out / 'checkpoints'}; starting fresh", file=sys.stderr)
         else:
@@ -306,32 +398,40 @@ def _eval_summary(ev: dict[str, np.ndarray], config, chunks: int) -> dict[str, A
 
 
 def main(argv: list[str] | None = None) -> RunResult:
-    known, config = _parse(sys.argv[1:] if argv is None else argv)
-    if known.coordinator is not None or known.num_processes > 1:
+    opts, config = parse(sys.argv[1:] if argv is None else list(argv))
+    if opts.coordinator is not None or opts.num_processes > 1:
         import jax
 
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
         jax.distributed.initialize(
-            coordinator_address=known.coordinator,
-            num_processes=known.num_processes,
-            process_id=known.process_id,
+            coordinator_address=opts.coordinator,
+            num_processes=opts.num_processes,
+            process_id=opts.process_id,
         )
     res = run(
         config,
-        known.seeds,
-        known.out,
-        known.resume,
-        known.max_chunks,
-        progress=not known.no_progress,
+        opts.seeds,
+        opts.out,
+        opts.resume,
+        opts.max_chunks,
+        progress=opts.progress,
+        preset=opts.preset,
     )
     s = res.eval["summary"]
     print(
-        f"eval on {config.eval_episodes} held-out scenes, {known.seeds} seed(s): "
+        f"eval on {config.eval_episodes} held-out scenes, {opts.seeds} seed(s): "
         f"success {s['success']['mean']:.3f} +- {s['success']['std']:.3f}, "
         f"collision episodes {s['collision_episode']['mean']:.3f}; wrote {res.out}"
     )
     return res
 
 
+def cli(argv: list[str] | None = None) -> None:
+    """``main`` for the command line: bad input exits with a one-line message, no traceback."""
+    from experiments._cli import run_cli
+
+    run_cli(main, argv)
+
+
 if __name__ == "__main__":
-    main()
+    cli()

@@ -4,11 +4,15 @@ Keeps the latest ``keep_latest`` checkpoints and the best one by evaluation scor
 rate minus the share of episodes with a collision (``AnyPreservationPolicy([LatestN, BestN])``).
 Saves are synchronous, so a checkpoint that ``save`` returned from is on disk. Restoring checks
 the stored config against the running one (a mismatch raises ``ValueError`` naming the fields)
-and, if the newest checkpoint cannot be read, warns and falls back to the previous one.
+and, if the newest checkpoint cannot be read, warns and falls back to the previous one; with
+``quarantine=True`` (what resuming a run does) the unreadable step is moved aside to
+``unreadable-step-N`` in the same directory, outside orbax's step naming, so it stays there for
+inspection and training can write step N again.
 """
 
 from __future__ import annotations
 
+import shutil
 import warnings
 from pathlib import Path
 from typing import Any
@@ -22,17 +26,20 @@ __all__ = ["Checkpointer", "config_mismatch", "RESUMABLE_FIELDS"]
 RESUMABLE_FIELDS = frozenset({"total_env_steps", "eval_every_chunks", "eval_episodes"})
 
 
-def config_mismatch(saved: dict[str, Any], current: dict[str, Any], prefix: str = "") -> list[str]:
-    """Dotted names of the fields whose values differ (resumable fields excepted)."""
+def config_mismatch(
+    saved: dict[str, Any], current: dict[str, Any], prefix: str = "", source: str = "checkpoint"
+) -> list[str]:
+    """``name (SOURCE: saved, now: current)`` for every field whose value differs, with dotted
+    names for nested fields (the fields of ``RESUMABLE_FIELDS`` excepted)."""
     out = []
     for name in sorted(set(saved) | set(current)):
         if not prefix and name in RESUMABLE_FIELDS:
             continue
         a, b = saved.get(name), current.get(name)
         if isinstance(a, dict) and isinstance(b, dict):
-            out += config_mismatch(a, b, prefix=f"{prefix}{name}.")
+            out += config_mismatch(a, b, prefix=f"{prefix}{name}.", source=source)
         elif a != b and not (isinstance(a, list | tuple) and list(a) == list(b or [])):
-            out.append(f"{prefix}{name} (checkpoint: {a!r}, now: {b!r})")
+            out.append(f"{prefix}{name} ({source}: {a!r}, now: {b!r})")
     return out
 
 
@@ -75,12 +82,31 @@ class Checkpointer:
             "meta"
         ]
 
+    def quarantine(self, step: int) -> Path:
+        """Moves step ``step`` aside to ``unreadable-step-N`` (``-2``, ``-3``, ... if taken) in the
+        checkpoint directory, where orbax no longer sees it; returns the new path. In a
+        multi-process run only process 0 moves it."""
+        target = self.directory / f"unreadable-step-{step}"
+        k = 1
+        while target.exists():
+            k += 1
+            target = self.directory / f"unreadable-step-{step}-{k}"
+        if jax.process_index() == 0:
+            shutil.move(self.directory / str(step), target)
+        self.manager.reload()
+        return target
+
     def restore(
-        self, abstract_state: Any, meta: dict[str, Any], step: int | None = None
+        self,
+        abstract_state: Any,
+        meta: dict[str, Any],
+        step: int | None = None,
+        quarantine: bool = False,
     ) -> tuple[int, Any] | None:
         """The newest readable checkpoint (or ``step``) as ``(step, state)``; ``None`` if none.
 
-        ``meta["config"]`` and ``meta["num_seeds"]`` must match the stored ones.
+        ``meta["config"]`` and ``meta["num_seeds"]`` must match the stored ones. An unreadable
+        step is skipped with a warning and, with ``quarantine``, moved aside (``quarantine``).
         """
         steps = [step] if step is not None else sorted(self.steps(), reverse=True)
         local = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
@@ -90,15 +116,19 @@ class Checkpointer:
             ),
             abstract_state,
         )
+        def skip(s: int, what: str, err: Exception) -> None:
+            moved = f"; moved to {self.quarantine(s).name}" if quarantine else ""
+            warnings.warn(
+                f"checkpoint {s} in {self.directory} is {what} ({err!r}){moved}; "
+                "falling back to the previous one",
+                stacklevel=3,
+            )
+
         for s in steps:
             try:
                 saved = self.read_meta(s)
             except Exception as err:  # unreadable: fall back to an older checkpoint
-                warnings.warn(
-                    f"checkpoint {s} in {self.directory} is unreadable ({err!r}); "
-                    "falling back to the previous one",
-                    stacklevel=2,
-                )
+                skip(s, "unreadable", err)
                 continue
             diff = config_mismatch(saved.get("config", {}), meta["config"])
             if saved.get("num_seeds") != meta["num_seeds"]:
@@ -115,11 +145,7 @@ class Checkpointer:
                     s, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
                 )
             except Exception as err:
-                warnings.warn(
-                    f"checkpoint {s} in {self.directory} is corrupt ({err!r}); "
-                    "falling back to the previous one",
-                    stacklevel=2,
-                )
+                skip(s, "corrupt", err)
                 continue
             return s, restored["state"]
         return None

@@ -1,13 +1,19 @@
-"""The multi-seed training script: outputs, exact resume, checkpoint safety, sharding, processes."""
+"""The multi-seed training script: outputs, exact resume (also past a corrupt checkpoint), the
+command line (every field a flag, no abbreviations, resume from the run's own config), checkpoint
+safety, sharding and processes."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 import os
+import re
 import shutil
 import socket
 import subprocess
 import sys
+import typing
 from pathlib import Path
 
 import jax
@@ -63,8 +69,16 @@ def _actors(out: Path, seeds: int):
     return [load_policy(out, seed=s).actor_params for s in range(seeds)]
 
 
-def _same(a, b, atol=0.0) -> bool:
+def _identical(a, b) -> bool:
+    return all(jax.tree.leaves(jax.tree.map(np.array_equal, a, b)))
+
+
+def _close(a, b, atol: float) -> bool:
     return all(jax.tree.leaves(jax.tree.map(lambda x, y: np.allclose(x, y, atol=atol), a, b)))
+
+
+def _steps(out: Path) -> list[int]:
+    return sorted(int(p.name) for p in (out / "checkpoints").iterdir() if p.name.isdigit())
 
 
 @pytest.fixture(scope="module")
@@ -103,36 +117,78 @@ def test_killed_and_resumed_equals_uninterrupted(straight_run, tmp_path):
     out, _ = straight_run
     part = tmp_path / "part"
     _cli(part, "--max-chunks", "2")  # "killed" after 2 of 4 chunks
-    assert sorted(int(p.name) for p in (part / "checkpoints").iterdir() if p.name.isdigit()) == [
-        1,
-        2,
-    ]
-    _cli(part, "--resume")
+    assert _steps(part) == [1, 2]
+    # The run directory's config.json is the config: no preset or field flags needed.
+    train_cli.main(["--resume", "--out", str(part), "--no-progress"])
     for a, b in zip(_actors(out, 2), _actors(part, 2), strict=True):
-        assert _same(a, b)
+        assert _identical(a, b)
     rows = (part / "metrics.csv").read_text().splitlines()
     assert len(rows) == 1 + 4 * 2  # no duplicated chunks after resume
 
 
-def test_resume_rejects_other_config(straight_run, tmp_path):
+def test_resume_past_a_corrupt_checkpoint_completes_bit_identical(straight_run, tmp_path):
+    """Stopped after 3 checkpoints, the newest truncated: resume falls back to step 2, moves step
+    3 aside for inspection, trains chunks 3 and 4 again (writing step 3 anew) and ends with the
+    uninterrupted run's parameters and evaluation, bit for bit."""
+    out, _ = straight_run
+    part = tmp_path / "part"
+    _cli(part, "--max-chunks", "3")
+    assert _steps(part) == [1, 2, 3]
+    files = [f for f in (part / "checkpoints" / "3").rglob("*") if f.is_file()]
+    for f in files:
+        f.write_bytes(f.read_bytes()[: len(f.read_bytes()) // 2])
+    with pytest.warns(UserWarning, match="checkpoint 3 .* moved to unreadable-step-3; falling"):
+        train_cli.main(["--resume", "--out", str(part), "--no-progress"])
+    aside = part / "checkpoints" / "unreadable-step-3"
+    assert sorted(f.relative_to(aside) for f in aside.rglob("*") if f.is_file()) == sorted(
+        f.relative_to(part / "checkpoints" / "3") for f in files
+    )
+    assert 3 in _steps(part) and 4 in _steps(part)
+    for a, b in zip(_actors(out, 2), _actors(part, 2), strict=True):
+        assert _identical(a, b)
+    ev_a = json.loads((out / "eval.json").read_text())["per_seed"]
+    ev_b = json.loads((part / "eval.json").read_text())["per_seed"]
+    assert ev_a == ev_b
+    assert len((part / "metrics.csv").read_text().splitlines()) == 1 + 4 * 2
+
+
+def test_resume_rejects_a_flag_that_changes_the_config(straight_run, tmp_path):
     out, _ = straight_run
     other = tmp_path / "other"
     shutil.copytree(out, other)
-    with pytest.raises(ValueError, match=r"batch_size \(checkpoint: 32, now: 16\)"):
+    with pytest.raises(ValueError, match=r"batch_size \(config.json: 32, now: 16\)"):
         _cli(other, "--resume", "--batch-size", "16")
+    with pytest.raises(ValueError, match=r"num_seeds \(config.json: 2, now: 3\)"):
+        _cli(other, "--resume", seeds=3)
+    with pytest.raises(ValueError, match=r"preset \(config.json: 'cpu', now: 'paper'\)"):
+        train_cli.parse(["--resume", "--out", str(other), "--preset", "paper"])
+    # A resumable field may change.
+    opts, config = train_cli.parse(["--resume", "--out", str(other), "--eval-every-chunks", "2"])
+    assert config.eval_every_chunks == 2 and opts.seeds == 2 and config.batch_size == 32
 
 
-def test_corrupt_latest_checkpoint_falls_back(straight_run, tmp_path):
+def test_resume_needs_an_existing_run_dir(tmp_path):
+    with pytest.raises(ValueError, match="--resume needs --out RUN_DIR"):
+        train_cli.parse(["--resume"])
+    with pytest.raises(ValueError, match=r"config\.json does not exist"):
+        train_cli.parse(["--resume", "--out", str(tmp_path / "none")])
+    with pytest.raises(SystemExit, match="^error: --resume needs --out"):
+        train_cli.cli(["--resume"])
+
+
+def test_corrupt_latest_checkpoint_falls_back_without_moving_it(straight_run, tmp_path):
+    """Reading a run (load_policy) skips an unreadable newest step and leaves it in place."""
     out, _ = straight_run
     bad = tmp_path / "bad"
     shutil.copytree(out, bad)
-    latest = max(int(p.name) for p in (bad / "checkpoints").iterdir() if p.name.isdigit())
+    latest = _steps(bad)[-1]
     for f in (bad / "checkpoints" / str(latest) / "state").rglob("*"):
         if f.is_file():
             f.write_bytes(b"garbage")
     with pytest.warns(UserWarning, match=f"checkpoint {latest} .* falling back"):
         pol = load_policy(bad, seed=0)
     assert pol.info["chunk"] < latest
+    assert _steps(bad)[-1] == latest
 
 
 def test_non_finite_loss_stops_and_keeps_last_checkpoint(tmp_path, monkeypatch):
@@ -173,6 +229,93 @@ def test_missing_run_dir_and_bad_seed(straight_run, tmp_path):
         load_policy(out, seed=5)
 
 
+def _flag_values(obj, prefix: str = ""):
+    """``(flag args, dotted field name, expected value)`` setting every field of the config
+    ``obj`` (nested dataclasses included) to a value other than its default."""
+    hints = typing.get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        value, flag = getattr(obj, f.name), f"--{prefix}{f.name.replace('_', '-')}"
+        name = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value):
+            yield from _flag_values(value, prefix=f"{name}.")
+        elif isinstance(value, bool):
+            no = f"--{prefix}no-{f.name.replace('_', '-')}"
+            yield [no if value else flag], name, not value
+        elif typing.get_origin(hints[f.name]) is typing.Literal:
+            other = next(c for c in typing.get_args(hints[f.name]) if c != value)
+            yield [flag, other], name, other
+        elif isinstance(value, int):
+            yield [flag, str(value + 1)], name, value + 1
+        elif isinstance(value, float):
+            new = 1.5 if not math.isfinite(value) else value + 0.5
+            yield [flag, repr(new)], name, new
+        elif isinstance(value, tuple):
+            yield [flag, "7", "9"], name, (7, 9)
+        elif value is None:
+            yield [flag, "1.5"], name, 1.5
+        else:
+            raise AssertionError(f"no test value for {name} = {value!r}")
+
+
+def test_every_config_field_is_settable_from_the_command_line():
+    from masac_jax.config import PRESETS
+
+    cases = list(_flag_values(PRESETS["cpu"]))
+    assert len(cases) > 40
+    for args, name, want in cases:
+        _, config = train_cli.parse(["--preset", "cpu", *args])
+        got = config
+        for part in name.split("."):
+            got = getattr(got, part)
+        assert got == pytest.approx(want) if isinstance(want, float) else got == want, name
+
+
+def test_flags_are_never_abbreviated():
+    opts, config = train_cli.parse(["--seed", "7"])
+    assert config.seed == 7 and opts.seeds == 1  # not --seeds 7
+    for args in (["--num", "2"], ["--see", "2"], ["--pre", "paper"], ["--resu"]):
+        with pytest.raises(SystemExit):
+            train_cli.parse(args)
+
+
+def test_help_prints_one_usage_with_every_run_option_explained(capsys, monkeypatch):
+    import ast
+    import inspect
+
+    monkeypatch.setenv("COLUMNS", "200")
+    with pytest.raises(SystemExit) as exit_:
+        train_cli.main(["--help"])
+    assert exit_.value.code == 0
+    text = re.sub(r"[│\s]+", " ", capsys.readouterr().out)
+    assert text.count("usage:") == 1
+    body = ast.parse(inspect.getsource(train_cli.RunOptions)).body[0].body
+    docs = {
+        a.target.id: b.value.value
+        for a, b in zip(body, body[1:], strict=False)
+        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr)
+    }
+    assert set(docs) == {f.name for f in dataclasses.fields(train_cli.RunOptions)}
+    for name, doc in docs.items():
+        flag = "--" + name.replace("_", "-")
+        assert re.search(re.escape(flag) + "[ ,]", text), name
+        assert " ".join(doc.split()[:3]) in text, name
+
+
+def test_several_processes_need_an_explicit_out():
+    with pytest.raises(ValueError, match="--out is required with --num-processes > 1"):
+        train_cli.parse(["--num-processes", "2", "--process-id", "0"])
+
+
+def test_export_policy_requires_out(straight_run, capsys):
+    from experiments import export_policy
+
+    out, _ = straight_run
+    with pytest.raises(SystemExit) as exit_:
+        export_policy.main([str(out)])
+    assert exit_.value.code == 2
+    assert "--out" in capsys.readouterr().err
+
+
 def _subprocess_env(devices: int) -> dict[str, str]:
     env = dict(os.environ)
     env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
@@ -210,7 +353,7 @@ def test_sharded_over_four_devices_equals_single_device(tmp_path):
     assert got.stdout.strip() == "4"
     subprocess.run(cmd, env=_subprocess_env(4), cwd=ROOT, check=True, capture_output=True)
     for a, b in zip(_actors(one, 4), _actors(four, 4), strict=True):
-        assert _same(a, b, atol=1e-5)
+        assert _close(a, b, atol=1e-5)
 
 
 def _free_port() -> int:
@@ -219,10 +362,8 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_two_processes_equal_one(tmp_path):
-    single = tmp_path / "single"
-    _cli(single, seeds=2)
-    multi = tmp_path / "multi"
+def _processes(out: Path, seeds: int, timeout: float = 300) -> list[tuple[int, str]]:
+    """``(returncode, output)`` of two local processes joined into one run (one device each)."""
     port = _free_port()
     procs = [
         subprocess.Popen(
@@ -233,9 +374,9 @@ def test_two_processes_equal_one(tmp_path):
                 "--preset",
                 "cpu",
                 "--seeds",
-                "2",
+                str(seeds),
                 "--out",
-                str(multi),
+                str(out),
                 "--no-progress",
                 "--coordinator",
                 f"127.0.0.1:{port}",
@@ -253,12 +394,49 @@ def test_two_processes_equal_one(tmp_path):
         )
         for i in range(2)
     ]
-    outs = [p.communicate(timeout=300)[0] for p in procs]
-    assert all(p.returncode == 0 for p in procs), outs
-    a = json.loads((single / "eval.json").read_text())["per_seed"]
+    outputs = [p.communicate(timeout=timeout)[0] for p in procs]
+    return [(p.returncode, out) for p, out in zip(procs, outputs, strict=True)]
+
+
+def test_two_processes_equal_one_process_on_two_devices(tmp_path):
+    """Two processes with one device each run the same partitioned program as one process with
+    two devices: the parameters, the evaluation and the logs are identical, and the logs hold
+    each seed once."""
+    two_devices = tmp_path / "two-devices"
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "experiments.train",
+            "--preset",
+            "cpu",
+            "--seeds",
+            "2",
+            "--out",
+            str(two_devices),
+            "--no-progress",
+            *TINY_ARGS,
+        ],
+        env=_subprocess_env(2),
+        cwd=ROOT,
+        check=True,
+        capture_output=True,
+    )
+    multi = tmp_path / "multi"
+    runs = _processes(multi, seeds=2)
+    assert all(code == 0 for code, _ in runs), runs
+    a = json.loads((two_devices / "eval.json").read_text())["per_seed"]
     b = json.loads((multi / "eval.json").read_text())["per_seed"]
-    # Each process compiles its own program, so float reassociation may differ slightly.
-    for k in a:
-        assert np.allclose(a[k], b[k], atol=1e-3), k
-    for x, y in zip(_actors(single, 2), _actors(multi, 2), strict=True):
-        assert _same(x, y, atol=1e-3)
+    assert a == b
+    for x, y in zip(_actors(two_devices, 2), _actors(multi, 2), strict=True):
+        assert _identical(x, y)
+    rows = (multi / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 1 + 4 * 2
+
+
+def test_two_processes_refuse_seeds_they_cannot_split(tmp_path):
+    runs = _processes(tmp_path / "odd", seeds=3, timeout=120)
+    for code, output in runs:
+        assert code != 0
+        assert "--seeds 3 is not a multiple of the 2 devices of the 2 processes" in output
+    assert not (tmp_path / "odd" / "metrics.csv").exists()
