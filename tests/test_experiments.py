@@ -1,4 +1,5 @@
-"""experiments.evaluate (Table III, Fig. 6/7, Table V) and the alpha-init ablation notebook."""
+"""experiments.evaluate (Table III, Fig. 6/7, Table V), its cases, runs, report and figures, and the
+alpha-init ablation notebook."""
 
 from __future__ import annotations
 
@@ -14,6 +15,9 @@ import pytest
 
 from envs import EnvParams, obs_dim
 from experiments import evaluate as ev
+from experiments import evaluation, report
+from experiments.cases import make_case, scene_batch
+from experiments.reference import straight_line_reference
 from masac_jax.networks import Actor
 from masac_jax.policy import Policy
 
@@ -27,10 +31,11 @@ OBS = {
     "safe_distance": 0.3,
 }
 # The quick run below skips a few parts to stay fast (each costs compile time, not new code):
-# ORCA with WORLD_TUNED (the same controller, other settings), the one_sided scene (Fig. 7's
-# code path is exercised by bilateral) and two of the four back-ends.
+# ORCA with WORLD_TUNED (the same controller, other settings), the one_sided scene and two of the
+# four back-ends. Its Fig. 6 scene is bilateral (12 robots in the 0.8 m arena), Fig. 7's crossing.
 METHODS = "masac,orca,maddpg,matd3,maac"
-SCENES = "bilateral"
+FIG6 = "bilateral"
+SCENES = "crossing"
 BACKENDS = "polyline,min_snap_corridor"
 
 
@@ -77,7 +82,7 @@ def run_dir(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("runs") / "tiny-run"
     meta = {"config": config_to_dict(config), "num_seeds": seeds}
     with Checkpointer(out / "checkpoints") as ck:
-        ck.save(1, state, meta, {"eval_success": 0.0})
+        ck.save(1, state, meta, {"eval_score": 0.0})
     (out / "config.json").write_text(json.dumps(meta))
     return out
 
@@ -96,10 +101,14 @@ def quick(policy_dir, run_dir, tmp_path_factory):
             str(out),
             "--methods",
             METHODS,
+            "--fig6-scene",
+            FIG6,
             "--scenes",
             SCENES,
             "--backends",
             BACKENDS,
+            "--solver",
+            "admm",
             "--no-progress",
         ]
     )
@@ -110,45 +119,47 @@ def test_quick_run_writes_tables_json_and_figures(quick):
     out, res = quick
     from PIL import Image
 
-    for name in ("fig6_crossing.png", "fig7_generalization.png"):
+    for name in ("fig6_bilateral.png", "fig7_generalization.png"):
         with Image.open(out / name) as im:
             im.load()  # decodes the whole image
             assert im.size[0] > 800 and im.size[1] > 300
     data = json.loads((out / "results.json").read_text())
-    assert set(data) == {"settings", "table3", "fig6", "scenes", "table5"}
-    assert data["settings"]["episodes"] == ev.QUICK["episodes"]
-    rows = data["table3"]["rows"]
-    assert list(rows) == METHODS.split(",")
+    assert data == res
+    assert set(data) == {"settings", "methods", "sections", "cases", "seeds", "table5"}
+    assert data["settings"]["backend_options"] == {"solver": "admm"}
+    assert list(data["methods"]) == METHODS.split(",")
     for m in ("maddpg", "matd3", "maac"):
-        assert rows[m]["not_implemented"] and rows[m]["metrics"] is None
-    for m in ("masac", "orca"):
-        met = rows[m]["metrics"]
-        assert set(met) >= {
-            "total_distance",
-            "total_time",
-            "total_reward",
-            "collisions",
-            "collision_episodes",
-            "success",
-            "min_distance",
-        }
+        assert not data["methods"][m]["implemented"]
+    sec = data["sections"]
+    assert sec == {
+        "table3": ["random-3-50"],
+        "scenes": ["bilateral-12-60", "crossing-3-60"],
+        "fig6": "bilateral-12-60",
+        "fig7": ["crossing-3-60"],
+        "table5": ["bilateral-12-50", "random-3-50"],
+    }
+    t3 = data["cases"]["random-3-50"]
+    assert t3["episodes"] == ev.QUICK["episodes"] and set(t3["methods"]) == {"masac", "orca"}
+    for met in t3["methods"].values():
         assert 0.0 <= met["success"] <= 1.0
         # No controller beats the dominant-axis bound of the physical reference.
-        assert met["total_time"] >= data["table3"]["reference"]["axis_bound_time"] - 1e-6
-    ref = data["table3"]["reference"]
+        assert met["total_time"] >= t3["reference"]["axis_bound_time"] - 1e-6
+    ref = t3["reference"]
     assert ref["axis_bound_time"] <= ref["total_time"] <= ref["total_time_uncapped"]
-    run = data["table3"]["run"]
-    assert run["seeds"] == 2 and len(run["per_seed"]) == 2
-    assert set(run["spread"]["success"]) == {"mean", "std", "min", "max"}
-    assert set(data["scenes"]) == {"bilateral"}
-    assert data["scenes"]["bilateral"]["num_robots"] == 12
-    assert set(data["scenes"]["bilateral"]["methods"]) == {"masac", "orca"}
-    assert data["fig6"]["name"] == "crossing"
-    t5 = data["table5"]["backends"]
-    assert list(t5) == BACKENDS.split(",")
-    assert t5["min_snap_corridor"]["random"]["trajectories"] == 3 * ev.QUICK["table5_scenes"]
+    # The 12-robot scene lives in its own 0.8 m arena in the scenes and in Table V alike.
+    for name in ("bilateral-12-60", "bilateral-12-50"):
+        assert data["cases"][name]["arena_half_size"] == 0.8
+    assert data["table5"]["cases"]["bilateral-12-50"]["arena_half_size"] == 0.8
+    seeds = data["seeds"]["random-3-50"]
+    assert seeds["seeds"] == 2 and len(seeds["per_seed"]) == 2
+    assert set(seeds["spread"]["success"]) == {"mean", "std", "min", "max"}
+    t5 = data["table5"]["cases"]
+    assert list(t5["random-3-50"]["backends"]) == BACKENDS.split(",")
+    assert t5["random-3-50"]["backends"]["min_snap_corridor"]["trajectories"] == 3 * 8
+    assert t5["bilateral-12-50"]["backends"]["polyline"]["trajectories"] == 12
 
     md = (out / "tables.md").read_text()
+    assert md == report.tables_markdown(data)
     for text in (
         "| MASAC (tiny) |",
         "| ORCA (RVO2 defaults, perfect sensing) |",
@@ -157,8 +168,8 @@ def test_quick_run_writes_tables_json_and_figures(quick):
         "| MAAC | not implemented yet |",
         "| Physical reference: straight line at full acceleration",
         "mean ± std over 2 seed(s)",
-        "### Scene crossing: 3 robots",
-        "### Scene bilateral: 12 robots, arena half-size 0.8",
+        "**bilateral(12), 1 episode, arena half-size 0.8 m, 60-step episodes**",
+        "**crossing(3), 1 episode, arena half-size 1.0 m, 60-step episodes**",
         "| Original waypoints (polyline) |",
         "| Ours (minimal snap + safety zone) |",
         "0.40 m/s",
@@ -167,13 +178,79 @@ def test_quick_run_writes_tables_json_and_figures(quick):
     assert not re.search(r"\bnan\b", md, re.IGNORECASE)
 
 
+def test_table5_smooths_the_rollouts_table_iii_measured(quick, policy_dir):
+    """Table V's waypoints are the Table III rollouts held at the goal: smoothing them again with
+    the planner gives the same numbers."""
+    from masac_jax.planner import HybridPlanner, hold_at_goal
+    from masac_jax.policy import Policy
+
+    _, res = quick
+    pol = Policy.load(policy_dir)
+    case = make_case("random", pol.env_params(1), 3, episodes=ev.QUICK["episodes"])
+    method = evaluation.Method("masac", "MASAC", pol)
+    ep = evaluation.run_episodes(method, case)
+    np.testing.assert_allclose(
+        res["cases"][case.name]["methods"]["masac"]["total_time"],
+        ep.metrics["total_time"].mean(),
+    )
+    wp = jax.vmap(hold_at_goal)(ep.pos, ep.reached, ep.goals)
+    alone = HybridPlanner(pol, backend="polyline").smooth(wp, ep.goals)
+    row = res["table5"]["cases"][case.name]["backends"]["polyline"]
+    assert row["cost_energy"] == pytest.approx(float(alone.backend["cost_energy"].mean()))
+    assert row["min_distance_smooth"] == pytest.approx(float(alone.min_distance_smooth.min()))
+
+
+def test_cases_draw_scenes_in_their_own_arena():
+    base = EnvParams(num_robots=1)
+    case = make_case("bilateral", base, episode_length=70, episodes=3, jitter=0.02)
+    assert case.name == "bilateral-12-70"
+    assert case.params.arena_half_size == 0.8 and case.params.num_robots == 12
+    s, g = scene_batch(case)
+    assert s.shape == g.shape == (3, 12, 2)
+    assert np.abs(s).max() <= 0.8 and np.abs(g).max() <= 0.8
+    assert not np.allclose(s[0], s[1])  # jittered per episode
+    exact = scene_batch(make_case("bilateral", base, episodes=2))[0]
+    np.testing.assert_array_equal(exact[0], exact[1])
+    with pytest.raises(ValueError, match="scene set 'crossing' has 3 robots, got 5"):
+        make_case("crossing", base, 5)
+    with pytest.raises(ValueError, match="Case.episodes must be >= 1"):
+        make_case("random", base, 3, episodes=0)
+    with pytest.raises(ValueError, match="unknown scenario 'corridor'"):
+        make_case("corridor", base)
+
+
+def test_solver_flag_reaches_the_back_end(monkeypatch, tmp_path):
+    from experiments import plan
+    from masac_jax import planner
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def record(self, *args, backend_options=None, **kwargs):
+        seen.append(backend_options)
+        raise Stop
+
+    monkeypatch.setattr(planner.HybridPlanner, "__init__", record)
+    with pytest.raises(Stop):
+        plan.main(["--solver", "boxosqp", "--frontend", "scripted", "--out", str(tmp_path)])
+    assert seen == [{"solver": "boxosqp"}]
+    captured = {}
+    monkeypatch.setattr(ev, "run", lambda **kw: captured.update(kw))
+    ev.main(["--solver", "boxosqp", "--out", str(tmp_path)])
+    assert captured["backend_options"] == {"solver": "boxosqp"}
+    with pytest.raises(SystemExit):
+        ev.main(["--solver", "cvxpy"])
+
+
 def test_reference_matches_the_world():
     """The closed-form straight-line times equal a rollout of that drive in the world."""
     from masac_jax.evaluate import episode_metrics, eval_scenes, rollout
 
     params = EnvParams(num_robots=3, episode_length=80)
     starts, goals = eval_scenes(params, 16)
-    ref = ev.straight_line_reference(starts, goals, params)
+    ref = straight_line_reference(starts, goals, params)
 
     def straight(key, obs, state):
         d = state.goal - state.pos
@@ -200,6 +277,9 @@ def test_reference_matches_the_world():
         (["--scenes", "one_sided,corridor"], r"unknown scenario 'corridor'; valid: \['crossing'"),
         (["--fig6-scene", "random"], r"unknown scenario 'random'; valid: \['crossing'"),
         (["--backends", "bezier"], r"unknown back-end 'bezier'; valid: \['polyline'"),
+        (["--table5-frontend", "sac"], r"--table5-frontend 'sac' must be one of the evaluated"),
+        (["--team-sizes", "3,0"], r"team size must be an int >= 1, got 0"),
+        (["--team-sizes", "3,x"], r"--team-sizes must be comma-separated ints"),
     ],
 )
 def test_unknown_names_list_the_valid_ones(args, match, tmp_path):
