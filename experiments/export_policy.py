@@ -37,7 +37,7 @@ def policy_report(policy: Policy, episodes: int = 100) -> dict:
     return out
 
 
-def main(argv: list[str] | None = None) -> dict:
+def _parser():
     ap = parser("export_policy", __doc__)
     ap.add_argument("run_dir", type=Path, help="a training run directory")
     ap.add_argument("--seed", type=int, default=None, help="default: the best seed of eval.json")
@@ -45,7 +45,11 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument(
         "--out", type=Path, required=True, help="the policy directory to write (required)"
     )
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = _parser().parse_args(argv)
     policy = load_policy(args.run_dir, args.seed, args.step)
     report = policy_report(policy)
     policy.save(args.out)

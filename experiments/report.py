@@ -6,14 +6,16 @@
     python -m experiments.report --check              # exit 1 if any of them is stale
 
 Every results table of ``README.md`` and ``docs/*.md`` stands between ``<!-- table:NAME -->``
-and ``<!-- /table:NAME -->`` and is rendered by ``TABLES[NAME]`` from the committed results file
-``RESULTS`` (written by ``python -m experiments.evaluate --out docs/results/evaluate``), so no
-number is copied by hand.
+and ``<!-- /table:NAME -->`` and is rendered by ``TABLES[NAME]`` from a committed results file
+(``SOURCES``): the evaluation's ``docs/results/evaluate/results.json`` (written by ``python -m
+experiments.evaluate --out docs/results/evaluate``) or the shipped policy's
+``masac_jax/pretrained/eval.json`` (written by ``experiments.export_policy``), so no number is
+copied by hand.
 """
 
 from __future__ import annotations
 
-import argparse
+import itertools
 import json
 import math
 import re
@@ -21,6 +23,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from experiments._cli import parser
 from experiments.paper import (
     BACKEND_LABELS,
     METHOD_NAMES,
@@ -33,6 +36,7 @@ from experiments.paper import (
 __all__ = [
     "DOCUMENTS",
     "RESULTS",
+    "SOURCES",
     "TABLES",
     "main",
     "render_document",
@@ -42,7 +46,13 @@ __all__ = [
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results" / "evaluate" / "results.json"
-"""The committed evaluation results the documents' tables come from."""
+"""The committed evaluation results most of the documents' tables come from."""
+SOURCES = {
+    "evaluate": RESULTS,
+    "pretrained": ROOT / "masac_jax" / "pretrained" / "eval.json",
+    "ablation": ROOT / "experiments" / "alpha_ablation.ipynb",
+}
+"""The committed results files, by name."""
 DOCUMENTS = (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")))
 """The documents whose marked tables ``--readme`` rewrites."""
 _MARKER = re.compile(
@@ -227,15 +237,50 @@ def paper_table5_md(res: dict[str, Any] | None = None) -> str:
     return "\n".join(lines)
 
 
-TABLES: dict[str, Callable[[dict[str, Any]], str]] = {
-    "table3": table3_md,
-    "seeds": seeds_md,
-    "scenes": scenes_md,
-    "table5": table5_md,
-    "paper_table3": paper_table3_md,
-    "paper_table5": paper_table5_md,
+def pretrained_md(ev: dict[str, Any]) -> str:
+    """The shipped policy's own evaluation (its ``eval.json``), one row per scene set."""
+    src = ev["source"]
+    lines = [
+        f"**The shipped policy: run {src['run_dir']}, seed {src['seed']}, checkpoint chunk "
+        f"{src['chunk']}; {ev['train_config']['env']['episode_length']}-step episodes**",
+        "",
+        "| Scenes | Success | Episodes with a collision | Collision pair-steps | "
+        "Avg total distance (m) | Avg total time (steps) | Min distance (m) |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name, m in ev["metrics"].items():
+        scenes = f"{m['episodes']} random" if name == "random" else f"{name} ({m['episodes']})"
+        lines.append(
+            f"| {scenes} | {100 * m['success']:.0f} % | {100 * m['collision_episode']:.0f} % | "
+            f"{m['collisions']:.0f} | {m['total_distance']:.2f} | {m['total_time']:.1f} | "
+            f"{m['min_distance']:.3f} |"
+        )
+    return "\n".join(lines)
+
+
+def ablation_md(notebook: dict[str, Any]) -> str:
+    """The table the executed alpha-init ablation notebook printed (its committed output)."""
+    for cell in notebook["cells"]:
+        for out in cell.get("outputs", []):
+            lines = "".join(out.get("text", "")).splitlines()
+            heads = [i for i, line in enumerate(lines) if line.startswith("| alpha_init")]
+            if heads:
+                rows = itertools.takewhile(lambda x: x.startswith("|"), lines[heads[0] :])
+                return "\n".join(rows)
+    raise ValueError("the alpha-init notebook holds no output table (execute it first)")
+
+
+TABLES: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
+    "table3": ("evaluate", table3_md),
+    "seeds": ("evaluate", seeds_md),
+    "scenes": ("evaluate", scenes_md),
+    "table5": ("evaluate", table5_md),
+    "paper_table3": ("evaluate", paper_table3_md),
+    "paper_table5": ("evaluate", paper_table5_md),
+    "pretrained": ("pretrained", pretrained_md),
+    "ablation": ("ablation", ablation_md),
 }
-"""The tables a document can mark, each rendered from the results dict."""
+"""The tables a document can mark: the results file (``SOURCES``) and the renderer of each."""
 
 
 def _notes(res: dict[str, Any]) -> str:
@@ -307,47 +352,53 @@ def tables_markdown(res: dict[str, Any]) -> str:
     return "\n".join(parts) + "\n"
 
 
-def render_document(text: str, res: dict[str, Any], where: str = "document") -> str:
-    """``text`` with every marked table re-rendered from ``res``. Raises ``ValueError`` naming
-    ``where`` for an unknown table name or an unclosed marker."""
+def _load_sources(sources: dict[str, Path]) -> dict[str, dict[str, Any]]:
+    return {name: json.loads(path.read_text()) for name, path in sources.items()}
+
+
+def render_document(text: str, data: dict[str, dict[str, Any]], where: str = "document") -> str:
+    """``text`` with every marked table re-rendered from ``data`` (the results of each source).
+    Raises ``ValueError`` naming ``where`` for an unknown table name or an unbalanced marker."""
     opened = re.findall(r"<!-- table:([a-z0-9_]+) -->", text)
     closed = re.findall(r"<!-- /table:([a-z0-9_]+) -->", text)
-    if sorted(opened) != sorted(closed):
+    if sorted(opened) != sorted(closed) or len(_MARKER.findall(text)) != len(opened):
         raise ValueError(f"{where}: unbalanced table markers (opened {opened}, closed {closed})")
     unknown = sorted(set(opened) - set(TABLES))
     if unknown:
         raise ValueError(f"{where}: unknown tables {unknown}; valid: {sorted(TABLES)}")
-    return _MARKER.sub(lambda m: f"{m[1]}{TABLES[m['name']](res)}\n{m[4]}", text)
+
+    def render(m: re.Match) -> str:
+        source, fn = TABLES[m["name"]]
+        return f"{m[1]}{fn(data[source])}\n{m[4]}"
+
+    return _MARKER.sub(render, text)
 
 
 def stale_tables(
-    res: dict[str, Any], documents: tuple[Path, ...] = DOCUMENTS, write: bool = False
+    documents: tuple[Path, ...] = DOCUMENTS,
+    sources: dict[str, Path] | None = None,
+    write: bool = False,
 ) -> list[str]:
-    """``document: table`` for every marked table that differs from its rendering (rewritten in
-    place when ``write``)."""
+    """``document: table`` for every marked table that differs from its rendering from the
+    results files (``SOURCES`` by default); the documents are rewritten in place when
+    ``write``."""
+    data = _load_sources(SOURCES if sources is None else sources)
     stale = []
     for doc in documents:
         text = doc.read_text()
-        new = render_document(text, res, str(doc))
-        if new != text:
-            old = {m["name"]: m["body"] for m in _MARKER.finditer(text)}
-            for m in _MARKER.finditer(new):
-                if old.get(m["name"]) != m["body"]:
-                    stale.append(
-                        f"{doc.relative_to(ROOT) if doc.is_relative_to(ROOT) else doc}: {m['name']}"
-                    )
-            if write:
-                doc.write_text(new)
+        new = render_document(text, data, str(doc))
+        old = [m["body"] for m in _MARKER.finditer(text)]
+        for m, body in zip(_MARKER.finditer(new), old, strict=True):
+            if m["body"] != body:
+                where = doc.relative_to(ROOT) if doc.is_relative_to(ROOT) else doc
+                stale.append(f"{where}: {m['name']}")
+        if write and new != text:
+            doc.write_text(new)
     return stale
 
 
-def main(argv: list[str] | None = None) -> list[str]:
-    ap = argparse.ArgumentParser(
-        prog="python -m experiments.report",
-        description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        allow_abbrev=False,
-    )
+def _parser():
+    ap = parser("report", __doc__)
     ap.add_argument(
         "results",
         nargs="?",
@@ -359,19 +410,25 @@ def main(argv: list[str] | None = None) -> list[str]:
     group.add_argument(
         "--readme",
         action="store_true",
-        help="rewrite the marked tables of README.md and docs/*.md from the results",
+        help="rewrite the marked tables of README.md and docs/*.md from the committed results",
     )
     group.add_argument(
         "--check",
         action="store_true",
-        help="exit with status 1, naming them, if any marked table differs from the results",
+        help="exit with status 1, naming them, if any marked table differs from its results",
     )
-    a = ap.parse_args(argv)
-    res = json.loads(a.results.read_text())
+    return ap
+
+
+def main(argv: list[str] | None = None) -> list[str]:
+    """Prints the report, or rewrites (``--readme``) or checks (``--check``) the documents'
+    tables; returns the stale ones."""
+    a = _parser().parse_args(argv)
     if not (a.readme or a.check):
-        print(tables_markdown(res), end="")
+        print(tables_markdown(json.loads(a.results.read_text())), end="")
         return []
-    stale = stale_tables(res, write=a.readme)
+    sources = {**SOURCES, "evaluate": a.results}
+    stale = stale_tables(sources=sources, write=a.readme)
     if a.check and stale:
         raise SystemExit(
             "stale tables (run `python -m experiments.report --readme`):\n  " + "\n  ".join(stale)
