@@ -6,7 +6,15 @@ import argparse
 from collections.abc import Callable, Sequence
 from typing import Any
 
-__all__ = ["parser", "run_cli", "split_names", "validate_names"]
+__all__ = [
+    "add_solver",
+    "command",
+    "parser",
+    "run_cli",
+    "solver_options",
+    "split_names",
+    "validate_names",
+]
 
 
 def parser(prog: str, doc: str) -> argparse.ArgumentParser:
@@ -18,6 +26,23 @@ def parser(prog: str, doc: str) -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         allow_abbrev=False,
     )
+
+
+def add_solver(ap: argparse.ArgumentParser) -> None:
+    """``--solver admm|boxosqp``: the QP solver of the ``min_snap_corridor`` back-end."""
+    import qp
+
+    ap.add_argument(
+        "--solver",
+        choices=qp.SOLVERS,
+        default=None,
+        help="the QP solver of min_snap_corridor (default: qp.smooth's)",
+    )
+
+
+def solver_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The back-end options ``--solver`` asks for (none when not given)."""
+    return {"solver": args.solver} if args.solver else {}
 
 
 def split_names(value: str) -> list[str]:
@@ -43,3 +68,13 @@ def run_cli(main: Callable[[list[str] | None], Any], argv: list[str] | None = No
         return main(argv)
     except (ValueError, FileNotFoundError) as err:
         raise SystemExit(f"error: {err}") from None
+
+
+def command(main: Callable[[list[str] | None], Any]) -> Callable[[list[str] | None], None]:
+    """The ``cli(argv=None)`` of a tool: ``main`` with bad input as a one-line message."""
+
+    def cli(argv: list[str] | None = None) -> None:
+        run_cli(main, argv)
+
+    cli.__doc__ = f"``{main.__module__}.main`` for the command line (see ``run_cli``)."
+    return cli

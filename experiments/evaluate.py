@@ -36,7 +36,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-from experiments._cli import parser, run_cli, split_names, validate_names
+from experiments._cli import (
+    add_solver,
+    command,
+    parser,
+    solver_options,
+    split_names,
+    validate_names,
+)
 from experiments.cases import FIXED_SCENES, make_case
 from experiments.paper import NOT_IMPLEMENTED
 
@@ -288,12 +295,7 @@ def _parser():
         default=None,
         help=f"comma-separated back-ends of Table V (default: all of {list(qp.METHODS)})",
     )
-    ap.add_argument(
-        "--solver",
-        choices=qp.SOLVERS,
-        default=None,
-        help="the QP solver of min_snap_corridor (default: qp.smooth's)",
-    )
+    add_solver(ap)
     ap.add_argument(
         "--quick", action="store_true", help=f"small fast run: {QUICK} unless given explicitly"
     )
@@ -328,15 +330,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         scene_jitter=a.scene_jitter,
         table5_frontend=a.table5_frontend,
         backends=tuple(split_names(a.backends)) if a.backends else None,
-        backend_options={"solver": a.solver} if a.solver else None,
+        backend_options=solver_options(a) or None,
         command=" ".join(["python -m experiments.evaluate", *argv]),
         progress=not a.no_progress,
     )
 
 
-def cli(argv: list[str] | None = None) -> None:
-    """``main`` for the command line: bad input exits with a one-line message, no traceback."""
-    run_cli(main, argv)
+cli = command(main)
 
 
 if __name__ == "__main__":

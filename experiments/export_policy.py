@@ -18,7 +18,7 @@ from pathlib import Path
 import jax
 
 from envs import scenarios
-from experiments._cli import parser, run_cli
+from experiments._cli import command, parser
 from masac_jax.evaluate import evaluate
 from masac_jax.policy import Policy, load_policy
 
@@ -73,9 +73,7 @@ def main(argv: list[str] | None = None) -> dict:
     return report
 
 
-def cli(argv: list[str] | None = None) -> None:
-    """``main`` for the command line: bad input exits with a one-line message, no traceback."""
-    run_cli(main, argv)
+cli = command(main)
 
 
 if __name__ == "__main__":

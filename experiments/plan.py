@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments._cli import parser, run_cli
+from experiments._cli import add_solver, command, parser, solver_options
 
 __all__ = ["cli", "main"]
 
@@ -106,12 +106,7 @@ def _parser():
         help=f"one of {list(FRONTENDS)}, a Policy.save directory or a training run directory",
     )
     ap.add_argument("--backend", default="min_snap_corridor", help=f"one of {list(qp.METHODS)}")
-    ap.add_argument(
-        "--solver",
-        choices=qp.SOLVERS,
-        default=None,
-        help="the QP solver of min_snap_corridor (default: qp.smooth's)",
-    )
+    add_solver(ap)
     ap.add_argument("--robot", type=int, default=0, help="robot of the profile figure")
     ap.add_argument("--boxes", action="store_true", help="draw the safety-zone boxes")
     ap.add_argument("--seed", type=int, default=0, help="key of random and jittered scenes")
@@ -136,7 +131,7 @@ def main(argv: list[str] | None = None) -> Any:
         raise ValueError(f"--backend must be one of {list(qp.METHODS)}, got {args.backend!r}")
     name, starts, goals, h = _scene(args)
     frontend, fe_label = load_frontend(args.frontend, EnvParams(arena_half_size=h))
-    options = {"solver": args.solver} if args.solver else {}
+    options = solver_options(args)
     planner = HybridPlanner(
         frontend, backend=args.backend, backend_options=options, env={"arena_half_size": h}
     )
@@ -177,9 +172,7 @@ def main(argv: list[str] | None = None) -> Any:
     return res
 
 
-def cli(argv: list[str] | None = None) -> None:
-    """``main`` for the command line: bad input exits with a one-line message, no traceback."""
-    run_cli(main, argv)
+cli = command(main)
 
 
 if __name__ == "__main__":

@@ -80,36 +80,50 @@ def _caption(case: dict[str, Any]) -> str:
     return f"{scenes}, arena half-size {case['arena_half_size']} m, {t}-step episodes"
 
 
-def _rows(res: dict[str, Any], case_name: str):
-    """``(label, metrics or None)`` per method, in the results' order."""
+def _method_table(
+    res: dict[str, Any], case_name: str, columns: tuple[str, ...], row: Callable[[dict], str]
+) -> list[str]:
+    """The caption and a table of one case: one row per method in the results' order,
+    ``row(metrics)`` the cells after the label (empty for a method not implemented yet)."""
     case = res["cases"][case_name]
+    lines = [
+        f"**{_caption(case)}**",
+        "",
+        "| Method | " + " | ".join(columns) + " |",
+        "|---" + "|---:" * len(columns) + "|",
+    ]
     for name, m in res["methods"].items():
-        yield m["label"], case["methods"].get(name) if m["implemented"] else None
+        if not m["implemented"]:
+            lines.append(f"| {m['label']} | not implemented yet" + " |" * len(columns))
+        elif name in case["methods"]:
+            lines.append(f"| {m['label']} | {row(case['methods'][name])} |")
+    return lines
+
+
+TABLE3_COLUMNS = (
+    "Avg total distance (m)",
+    "Avg total time (steps)",
+    "Avg total reward",
+    "Collisions: pair-steps (episodes with any)",
+    "Success",
+    "Min distance (m)",
+)
 
 
 def table3_md(res: dict[str, Any]) -> str:
     """Table III for every random-scene case: one row per method, the spread over a training
     run's seeds, and the straight-line reference."""
+
+    def row(m: dict[str, Any]) -> str:
+        return (
+            f"{m['total_distance']:.3f} | {m['total_time']:.2f} | {m['total_reward']:.2f} | "
+            f"{m['collisions']:.0f} ({100 * m['collision_episodes']:.0f} %) | "
+            f"{100 * m['success']:.1f} % | {m['min_distance']:.3f}"
+        )
+
     out = []
     for name in res["sections"]["table3"]:
-        case = res["cases"][name]
-        out += [
-            f"**{_caption(case)}**",
-            "",
-            "| Method | Avg total distance (m) | Avg total time (steps) | Avg total reward | "
-            "Collisions: pair-steps (episodes with any) | Success | Min distance (m) |",
-            "|---|---:|---:|---:|---:|---:|---:|",
-        ]
-        for label, m in _rows(res, name):
-            if m is None:
-                out.append(f"| {label} | not implemented yet | | | | | |")
-                continue
-            out.append(
-                f"| {label} | {m['total_distance']:.3f} | {m['total_time']:.2f} | "
-                f"{m['total_reward']:.2f} | {m['collisions']:.0f} "
-                f"({100 * m['collision_episodes']:.0f} %) | {100 * m['success']:.1f} % | "
-                f"{m['min_distance']:.3f} |"
-            )
+        out += _method_table(res, name, TABLE3_COLUMNS, row)
         seeds = (res.get("seeds") or {}).get(name)
         if seeds is not None:
             sp = seeds["spread"]
@@ -120,7 +134,7 @@ def table3_md(res: dict[str, Any]) -> str:
                 f"({_pm(sp['collision_episodes'], '.0f', 100)} %) | "
                 f"{_pm(sp['success'], '.1f', 100)} % | {_pm(sp['min_distance'])} |"
             )
-        ref = case["reference"]
+        ref = res["cases"][name]["reference"]
         out += [
             f"| Physical reference: straight line at full acceleration, others ignored | "
             f"{ref['total_distance']:.3f} | {ref['total_time']:.2f} | - | - | "
@@ -138,9 +152,8 @@ def seeds_md(res: dict[str, Any]) -> str:
             f"**{_caption(res['cases'][name])}: each seed of {seeds['run_dir']} (checkpoint "
             f"chunk {seeds['chunk']})**",
             "",
-            "| Seed | Avg total distance (m) | Avg total time (steps) | Avg total reward | "
-            "Collisions (episodes with any) | Success | Min distance (m) |",
-            "|---:|---:|---:|---:|---:|---:|---:|",
+            "| Seed | " + " | ".join(TABLE3_COLUMNS) + " |",
+            "|---:" * (len(TABLE3_COLUMNS) + 1) + "|",
         ]
         for s, m in enumerate(seeds["per_seed"]):
             out.append(
@@ -155,26 +168,27 @@ def seeds_md(res: dict[str, Any]) -> str:
 
 def scenes_md(res: dict[str, Any]) -> str:
     """The fixed scenes (Fig. 6 and Fig. 7): one table per case."""
+    columns = (
+        "Total distance (m)",
+        "Average time (steps)",
+        "Robots arrived",
+        "Success",
+        "Collision pair-steps",
+        "Min distance (m)",
+    )
     out = []
     for name in res["sections"]["scenes"]:
         case = res["cases"][name]
         n = case["num_robots"]
-        out += [
-            f"**{_caption(case)}**",
-            "",
-            "| Method | Total distance (m) | Average time (steps) | Robots arrived | Success | "
-            "Collision pair-steps | Min distance (m) |",
-            "|---|---:|---:|---:|---:|---:|---:|",
-        ]
-        for label, m in _rows(res, name):
-            if m is None:
-                out.append(f"| {label} | not implemented yet | | | | | |")
-                continue
-            out.append(
-                f"| {label} | {m['total_distance']:.2f} | {m['average_time']:.1f} | "
+
+        def row(m: dict[str, Any], n: int = n) -> str:
+            return (
+                f"{m['total_distance']:.2f} | {m['average_time']:.1f} | "
                 f"{_count(m['reached_fraction'] * n)}/{n} | {100 * m['success']:.0f} % | "
-                f"{_count(m['collisions'])} | {m['min_distance']:.3f} |"
+                f"{_count(m['collisions'])} | {m['min_distance']:.3f}"
             )
+
+        out += _method_table(res, name, columns, row)
         ref = case["reference"]
         out += [
             f"| Straight line at full acceleration, others ignored | "

@@ -29,6 +29,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 import tyro
 
+from experiments._cli import command
 from masac_jax.config import PRESETS, TrainConfig, config_from_dict, config_to_dict
 
 __all__ = ["RunOptions", "RunResult", "cli", "main", "parse", "run"]
@@ -36,11 +37,16 @@ __all__ = ["RunOptions", "RunResult", "cli", "main", "parse", "run"]
 PRESET_NAMES = tuple(sorted(PRESETS))
 
 
-@dataclass
+@dataclass(frozen=True)
 class RunResult:
-    state: Any  # final TrainState, leaves [S, ...]
-    eval: dict[str, Any]  # eval.json contents
+    """What a training run returns."""
+
+    state: Any
+    """The final ``TrainState``, every leaf ``[seeds, ...]``."""
+    eval: dict[str, Any]
+    """The contents of ``eval.json``."""
     out: Path
+    """The run directory."""
 
 
 @dataclass(frozen=True)
@@ -426,11 +432,7 @@ def main(argv: list[str] | None = None) -> RunResult:
     return res
 
 
-def cli(argv: list[str] | None = None) -> None:
-    """``main`` for the command line: bad input exits with a one-line message, no traceback."""
-    from experiments._cli import run_cli
-
-    run_cli(main, argv)
+cli = command(main)
 
 
 if __name__ == "__main__":

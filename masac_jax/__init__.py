@@ -21,5 +21,4 @@ _EXPORTS = {
     "TrainState": "masac_jax.train",
     "make_train": "masac_jax.train",
 }
-__all__ = sorted(_EXPORTS)
-__getattr__, __dir__ = lazy_exports(__name__, globals(), _EXPORTS)
+__all__, __getattr__, __dir__ = lazy_exports(__name__, globals(), _EXPORTS)

@@ -9,10 +9,10 @@ from typing import Any
 
 def lazy_exports(
     package: str, namespace: dict[str, Any], exports: dict[str, str]
-) -> tuple[Callable[[str], Any], Callable[[], list[str]]]:
-    """``(__getattr__, __dir__)`` for ``package``: ``exports`` maps a public name to the module
-    that defines it; the module is imported when the name is first read, and the value cached in
-    the package's ``namespace``."""
+) -> tuple[list[str], Callable[[str], Any], Callable[[], list[str]]]:
+    """``(__all__, __getattr__, __dir__)`` for ``package``: ``exports`` maps a public name to the
+    module that defines it; the module is imported when the name is first read, and the value
+    cached in the package's ``namespace``."""
 
     def getattr_(name: str) -> Any:
         if name not in exports:
@@ -24,4 +24,4 @@ def lazy_exports(
     def dir_() -> list[str]:
         return sorted(set(namespace) | set(exports))
 
-    return getattr_, dir_
+    return sorted(exports), getattr_, dir_

@@ -12,24 +12,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from policies import random_policy
 
-from envs import EnvParams, obs_dim
+from envs import EnvParams
 from experiments import evaluate as ev
 from experiments import evaluation, report
 from experiments.cases import make_case, scene_batch
 from experiments.reference import straight_line_reference
-from masac_jax.networks import Actor
-from masac_jax.policy import Policy
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOK = ROOT / "experiments" / "alpha_ablation.ipynb"
-OBS = {
-    "num_neighbors": 2,
-    "index_slots": 3,
-    "observe_neighbor_velocity": True,
-    "sensing_radius": float("inf"),
-    "safe_distance": 0.3,
-}
 # The quick run below skips a few parts to stay fast (each costs compile time, not new code):
 # ORCA with WORLD_TUNED (the same controller, other settings), the one_sided scene and two of the
 # four back-ends. Its Fig. 6 scene is bilateral (12 robots in the 0.8 m arena), Fig. 7's crossing.
@@ -42,10 +34,7 @@ BACKENDS = "polyline,min_snap_corridor"
 @pytest.fixture(scope="module")
 def policy_dir(tmp_path_factory) -> Path:
     """An untrained 3-actor policy saved with Policy.save."""
-    actor = Actor((16, 16))
-    keys = jax.random.split(jax.random.PRNGKey(0), 3)
-    params = jax.vmap(actor.init, (0, None))(keys, jnp.zeros(obs_dim(EnvParams(**OBS))))
-    return Policy(params, (16, 16), OBS).save(tmp_path_factory.mktemp("policy") / "tiny")
+    return random_policy(hidden=(16, 16)).save(tmp_path_factory.mktemp("policy") / "tiny")
 
 
 def _tiny_config():

@@ -7,37 +7,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from policies import OBS, random_policy
 
 import qp
 from envs import EnvParams, scenarios
 from masac_jax.baselines.orca import WORLD_TUNED, ORCAController
 from masac_jax.evaluate import episode_metrics, rollout
-from masac_jax.networks import Actor
 from masac_jax.planner import HybridPlanner, PlanResult, hold_at_goal
-from masac_jax.policy import Policy
-
-OBS = {
-    "num_neighbors": 2,
-    "index_slots": 3,
-    "observe_neighbor_velocity": True,
-    "sensing_radius": float("inf"),
-    "safe_distance": 0.3,
-}
-
-
-def _random_policy(obs_params=OBS, seed=0) -> Policy:
-    dim = EnvParams(num_robots=1, **obs_params)
-    from envs import obs_dim
-
-    actor = Actor((32, 32))
-    keys = jax.random.split(jax.random.PRNGKey(seed), 3)
-    params = jax.vmap(actor.init, (0, None))(keys, jnp.zeros(obs_dim(dim)))
-    return Policy(params, (32, 32), obs_params)
 
 
 @pytest.fixture(scope="module")
 def policy():
-    return _random_policy()
+    return random_policy()
 
 
 @pytest.mark.parametrize("scene", ["crossing", "one_sided", "bilateral"])
@@ -147,7 +128,7 @@ def test_save_and_load_round_trip_exactly(batch, tmp_path):
 def test_decentralized_execution(policy):
     """Robot 0's first move depends only on what robot 0 senses."""
     obs = dict(OBS, sensing_radius=0.6, num_neighbors=1)
-    pol = _random_policy(obs, seed=1)
+    pol = random_policy(obs, seed=1)
     planner = HybridPlanner(pol, backend="polyline")
     starts = np.array([[-0.8, -0.8], [-0.3, -0.8], [0.7, 0.7]], np.float32)
     goals = np.array([[0.8, 0.8], [0.8, -0.8], [-0.8, 0.7]], np.float32)
@@ -264,3 +245,21 @@ def test_bad_batch_names_scene_and_team_size(policy):
 def test_smooth_bad_input(policy, waypoints, goals, match):
     with pytest.raises(ValueError, match=match):
         HybridPlanner(policy, backend="polyline").smooth(waypoints, goals)
+
+
+def test_plots_of_one_scene_of_a_batch(batch, tmp_path):
+    from masac_jax import plotting
+
+    _, _, goals, res = batch
+    fig = plotting.plot_plan(res, tmp_path / "plan.png", scene=2, boxes=(0.1, 0.1))
+    dashed = [line for line in fig.axes[0].lines if line.get_linestyle() == "--"]
+    np.testing.assert_allclose(dashed[1].get_xydata(), res.waypoints[2, 1], atol=1e-6)
+    assert (tmp_path / "plan.png").read_bytes()[:4] == b"\x89PNG"
+    fig = plotting.plot_profile(res, robot=1, scene=2)
+    assert len(fig.axes) == 4
+    gif = plotting.animate_plan(res, tmp_path / "a.gif", scene=2, frames=5)
+    assert gif.read_bytes()[:3] == b"GIF"
+    with pytest.raises(ValueError, match=r"scene must be in \[0, 4\), got 4"):
+        plotting.plot_plan(res, scene=4)
+    with pytest.raises(ValueError, match=r"robot must be in \[0, 3\), got 3"):
+        plotting.plot_profile(res, robot=3)

@@ -49,20 +49,19 @@ TINY_ARGS = [
 ]  # 4 chunks of 10 iterations
 
 
+def _args(out: Path, *extra: str, seeds: int = 2) -> list[str]:
+    """The tiny run's command line (after ``python -m experiments.train``)."""
+    return ["--preset", "cpu", "--seeds", str(seeds), "--out", str(out), "--no-progress"] + [
+        *TINY_ARGS,
+        *extra,
+    ]
+
+
+TRAIN = [sys.executable, "-m", "experiments.train"]
+
+
 def _cli(out: Path, *extra: str, seeds: int = 2):
-    return train_cli.main(
-        [
-            "--preset",
-            "cpu",
-            "--seeds",
-            str(seeds),
-            "--out",
-            str(out),
-            "--no-progress",
-            *TINY_ARGS,
-            *extra,
-        ]
-    )
+    return train_cli.main(_args(out, *extra, seeds=seeds))
 
 
 def _actors(out: Path, seeds: int):
@@ -328,19 +327,7 @@ def test_sharded_over_four_devices_equals_single_device(tmp_path):
     one = tmp_path / "one"
     _cli(one, seeds=4)
     four = tmp_path / "four"
-    cmd = [
-        sys.executable,
-        "-m",
-        "experiments.train",
-        "--preset",
-        "cpu",
-        "--seeds",
-        "4",
-        "--out",
-        str(four),
-        "--no-progress",
-        *TINY_ARGS,
-    ]
+    cmd = TRAIN + _args(four, seeds=4)
     probe = "import jax; print(jax.device_count())"
     got = subprocess.run(
         [sys.executable, "-c", probe],
@@ -367,25 +354,9 @@ def _processes(out: Path, seeds: int, timeout: float = 300) -> list[tuple[int, s
     port = _free_port()
     procs = [
         subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "experiments.train",
-                "--preset",
-                "cpu",
-                "--seeds",
-                str(seeds),
-                "--out",
-                str(out),
-                "--no-progress",
-                "--coordinator",
-                f"127.0.0.1:{port}",
-                "--num-processes",
-                "2",
-                "--process-id",
-                str(i),
-                *TINY_ARGS,
-            ],
+            TRAIN
+            + _args(out, "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", seeds=seeds)
+            + ["--process-id", str(i)],
             env=_subprocess_env(1),
             cwd=ROOT,
             stdout=subprocess.PIPE,
@@ -404,19 +375,7 @@ def test_two_processes_equal_one_process_on_two_devices(tmp_path):
     each seed once."""
     two_devices = tmp_path / "two-devices"
     subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "experiments.train",
-            "--preset",
-            "cpu",
-            "--seeds",
-            "2",
-            "--out",
-            str(two_devices),
-            "--no-progress",
-            *TINY_ARGS,
-        ],
+        TRAIN + _args(two_devices),
         env=_subprocess_env(2),
         cwd=ROOT,
         check=True,

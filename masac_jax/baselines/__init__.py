@@ -21,5 +21,4 @@ _EXPORTS = {
     "world_config": "masac_jax.baselines.orca",
     "ScriptedPolicy": "masac_jax.baselines.scripted",
 }
-__all__ = sorted(_EXPORTS)
-__getattr__, __dir__ = lazy_exports(__name__, globals(), _EXPORTS)
+__all__, __getattr__, __dir__ = lazy_exports(__name__, globals(), _EXPORTS)
