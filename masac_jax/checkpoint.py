@@ -116,6 +116,7 @@ class Checkpointer:
             ),
             abstract_state,
         )
+
         def skip(s: int, what: str, err: Exception) -> None:
             moved = f"; moved to {self.quarantine(s).name}" if quarantine else ""
             warnings.warn(
