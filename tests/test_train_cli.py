@@ -323,11 +323,9 @@ def _subprocess_env(devices: int) -> dict[str, str]:
     return env
 
 
-def test_sharded_over_four_devices_equals_single_device(tmp_path):
-    one = tmp_path / "one"
-    _cli(one, seeds=4)
-    four = tmp_path / "four"
-    cmd = TRAIN + _args(four, seeds=4)
+@pytest.fixture(scope="module")
+def four_devices(tmp_path_factory) -> Path:
+    """The tiny run of 4 seeds in one process with 4 simulated CPU devices, one seed each."""
     probe = "import jax; print(jax.device_count())"
     got = subprocess.run(
         [sys.executable, "-c", probe],
@@ -338,8 +336,23 @@ def test_sharded_over_four_devices_equals_single_device(tmp_path):
         check=True,
     )
     assert got.stdout.strip() == "4"
-    subprocess.run(cmd, env=_subprocess_env(4), cwd=ROOT, check=True, capture_output=True)
-    for a, b in zip(_actors(one, 4), _actors(four, 4), strict=True):
+    out = tmp_path_factory.mktemp("runs") / "four"
+    subprocess.run(
+        TRAIN + _args(out, seeds=4),
+        env=_subprocess_env(4),
+        cwd=ROOT,
+        check=True,
+        capture_output=True,
+    )
+    return out
+
+
+def test_sharded_over_four_devices_equals_single_device(four_devices, tmp_path):
+    """One device runs the 4 seeds as one batch, four devices one seed each: XLA may order the
+    batched float operations differently, hence the tolerance."""
+    one = tmp_path / "one"
+    _cli(one, seeds=4)
+    for a, b in zip(_actors(one, 4), _actors(four_devices, 4), strict=True):
         assert _close(a, b, atol=1e-5)
 
 
@@ -369,25 +382,17 @@ def _processes(out: Path, seeds: int, timeout: float = 300) -> list[tuple[int, s
     return [(p.returncode, out) for p, out in zip(procs, outputs, strict=True)]
 
 
-def test_two_processes_equal_one_process_on_two_devices(tmp_path):
-    """Two processes with one device each run the same partitioned program as one process with
-    two devices: the parameters, the evaluation and the logs are identical, and the logs hold
-    each seed once."""
-    two_devices = tmp_path / "two-devices"
-    subprocess.run(
-        TRAIN + _args(two_devices),
-        env=_subprocess_env(2),
-        cwd=ROOT,
-        check=True,
-        capture_output=True,
-    )
+def test_two_processes_equal_one_process_with_one_device_per_seed(four_devices, tmp_path):
+    """Two processes with one device each run the same partitioned per-device program (one seed
+    per device) as one process with four devices: seeds 0 and 1 have identical parameters and
+    evaluations, and the logs hold each seed once."""
     multi = tmp_path / "multi"
     runs = _processes(multi, seeds=2)
     assert all(code == 0 for code, _ in runs), runs
-    a = json.loads((two_devices / "eval.json").read_text())["per_seed"]
+    a = json.loads((four_devices / "eval.json").read_text())["per_seed"]
     b = json.loads((multi / "eval.json").read_text())["per_seed"]
-    assert a == b
-    for x, y in zip(_actors(two_devices, 2), _actors(multi, 2), strict=True):
+    assert {k: v[:2] for k, v in a.items()} == b
+    for x, y in zip(_actors(four_devices, 2), _actors(multi, 2), strict=True):
         assert _identical(x, y)
     rows = (multi / "metrics.csv").read_text().splitlines()
     assert len(rows) == 1 + 4 * 2
