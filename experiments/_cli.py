@@ -1,0 +1,80 @@
+"""What the experiment commands share: name lists, their validation, and one-line errors."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable, Sequence
+from typing import Any
+
+__all__ = [
+    "add_solver",
+    "command",
+    "parser",
+    "run_cli",
+    "solver_options",
+    "split_names",
+    "validate_names",
+]
+
+
+def parser(prog: str, doc: str) -> argparse.ArgumentParser:
+    """An argument parser for ``python -m experiments.PROG``: the first paragraph of ``doc`` as
+    its description, the usage examples kept as written, and no abbreviated flags."""
+    return argparse.ArgumentParser(
+        prog=f"python -m experiments.{prog}",
+        description=doc.split("\n\n")[0],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        allow_abbrev=False,
+    )
+
+
+def add_solver(ap: argparse.ArgumentParser) -> None:
+    """``--solver admm|boxosqp``: the QP solver of the ``min_snap_corridor`` back-end."""
+    import qp
+
+    ap.add_argument(
+        "--solver",
+        choices=qp.SOLVERS,
+        default=None,
+        help="the QP solver of min_snap_corridor (default: qp.smooth's)",
+    )
+
+
+def solver_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The back-end options ``--solver`` asks for (none when not given)."""
+    return {"solver": args.solver} if args.solver else {}
+
+
+def split_names(value: str) -> list[str]:
+    """``"a, b,,c"`` -> ``["a", "b", "c"]``."""
+    return [v.strip() for v in value.split(",") if v.strip()]
+
+
+def validate_names(kind: str, names: Sequence[str], valid: Sequence[str]) -> list[str]:
+    """``names`` without repeats if every one is in ``valid``; otherwise ``ValueError`` listing
+    the valid ones (also for an empty list)."""
+    bad = [n for n in names if n not in valid]
+    if bad:
+        raise ValueError(f"unknown {kind} {', '.join(map(repr, bad))}; valid: {list(valid)}")
+    if not names:
+        raise ValueError(f"no {kind} given; valid: {list(valid)}")
+    return list(dict.fromkeys(names))
+
+
+def run_cli(main: Callable[[list[str] | None], Any], argv: list[str] | None = None) -> Any:
+    """``main(argv)`` for the command line: bad input (``ValueError``, ``FileNotFoundError``)
+    exits with a one-line message instead of a traceback."""
+    try:
+        return main(argv)
+    except (ValueError, FileNotFoundError) as err:
+        raise SystemExit(f"error: {err}") from None
+
+
+def command(main: Callable[[list[str] | None], Any]) -> Callable[[list[str] | None], None]:
+    """The ``cli(argv=None)`` of a tool: ``main`` with bad input as a one-line message."""
+
+    def cli(argv: list[str] | None = None) -> None:
+        run_cli(main, argv)
+
+    cli.__doc__ = f"``{main.__module__}.main`` for the command line (see ``run_cli``)."
+    return cli
