@@ -87,6 +87,9 @@ class EnvParams:
     ``paper`` preset uses 3 (Eq. (11)'s index ``i``)."""
     observe_neighbor_velocity: bool = struct.field(pytree_node=False, default=True)
     """Add each neighbour's relative velocity to its observation slot (paper: positions only)."""
+    observe_neighbor_gap: bool = struct.field(pytree_node=False, default=False)
+    """Add each neighbour's gap ``|p_j - p_i| - safe_distance`` to its observation slot (the
+    distance a network would otherwise have to compute from the relative position)."""
     global_state_velocities: bool = struct.field(pytree_node=False, default=False)
     """Add all velocities to the critic's global state (paper, Eq. (12): positions and goals)."""
     goal_reward: float = 1.0
@@ -125,14 +128,15 @@ class EnvState:
 
 
 def _slot_width(params: EnvParams) -> int:
-    return 5 if params.observe_neighbor_velocity else 3
+    return 3 + 2 * params.observe_neighbor_velocity + params.observe_neighbor_gap
 
 
 def obs_layout(params: EnvParams) -> dict[str, slice]:
     """Named column slices of one robot's observation.
 
     ``relative``: ``index`` (if observed), ``vel``, ``goal_rel``, ``walls`` (distances to the +x,
-    -x, +y, -y walls), ``neighbors`` (k slots of [rel_pos(2), rel_vel(2) if observed, mask(1)]),
+    -x, +y, -y walls), ``neighbors`` (k slots of [rel_pos(2), rel_vel(2) and gap(1) if observed,
+    mask(1)]),
     ``r_safe``. ``paper``: ``index``, ``vel``, ``pos``, ``goal_rel``, ``neighbors``, ``r_safe``.
     """
     out, o = {}, 0
@@ -559,6 +563,8 @@ class MultiRobotEnv:
         fields = [state.pos[nbr] - state.pos[:, None, :]]
         if params.observe_neighbor_velocity:
             fields.append(state.vel[nbr] - state.vel[:, None, :])
+        if params.observe_neighbor_gap:
+            fields.append(jnp.where(visible, -neg[..., None] - params.safe_distance, 0.0))
         slot = jnp.concatenate(fields, axis=-1) * visible
         slot = jnp.concatenate([slot, visible.astype(slot.dtype)], axis=-1)
         return jnp.pad(slot, ((0, 0), (0, k - kk), (0, 0)))

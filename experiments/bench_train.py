@@ -88,8 +88,8 @@ def bench(batch: int, iters: int, reps: int) -> dict[str, float]:
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list | tuple) else cost
     flops = float(cost.get("flops", 0.0))
-    gdim = ts.buffer.data.gstate.shape[-1]
     n, d = ts.obs.shape[-2:]
+    gdim = n * (6 if cfg.env.global_state_velocities else 4)  # Eq. (12)'s global state
     widths = [gdim + n * d + n * 2, *cfg.critic_hidden, 1]
     throughput = matmul_throughput(batch, widths)
     flop_limit = flops / throughput
@@ -102,16 +102,26 @@ def bench(batch: int, iters: int, reps: int) -> dict[str, float]:
     p = cfg.env
     step = jax.jit(lambda k, s, a: world.step_batch(k, s, a, p))
     explore = jax.jit(algo.explore)
-    gs = jax.jit(jax.vmap(world.global_state, (0, None)), static_argnums=1)
     add = jax.jit(buffer_add)
     sample = jax.jit(buffer_sample, static_argnums=2)
 
     def unfused_iter(state, buf, obs, algo_state, key):
         k1, k2, k3, k4 = jax.random.split(key, 4)
-        action = explore(algo_state, obs, k1)
+        action = explore(algo_state, obs, k1, 0)
         obs2, state2, r, te, tr_, info = step(k2, state, action)
+        fin = info["final_state"]
         t = Transition(
-            gs(state, p), obs, action, r, gs(info["final_state"], p), info["final_obs"], te
+            obs=obs,
+            action=action,
+            reward=r,
+            next_obs=info["final_obs"],
+            terminated=te,
+            pos=state.pos,
+            vel=state.vel,
+            next_pos=fin.pos,
+            next_vel=fin.vel,
+            goal=state.goal,
+            active=state.active,
         )
         buf = add(buf, t)
         algo_state, m = update(algo_state, sample(buf, k3, batch), k4, hp)

@@ -88,19 +88,27 @@ def make_case(
     episodes: int = 1,
     jitter: float = 0.0,
 ) -> Case:
-    """The case of ``scene_set`` in ``base``'s world, in the arena the scene set is designed for.
+    """The case of ``scene_set`` in ``base``'s world (observation, dynamics, reward), in the arena
+    the scene set is designed for: random scenes in ``masac_jax.evaluate.random_case``'s arena for
+    the team size (2 m for 3 and 6 robots, 3 m for 12, the same density beyond), fixed scenes in
+    ``envs.scenarios.scenario_arena``'s.
 
-    ``num_robots``: default the scene set's own team size; ``episode_length``: default ``base``'s.
-    Raises ``ValueError`` for a team size a fixed-size scene set does not have.
+    ``num_robots``: default the scene set's own team size (3 for random); ``episode_length``:
+    default the standard case's (``masac_jax.evaluate``). Raises ``ValueError`` for a team size a
+    fixed-size scene set does not have.
     """
-    default_n, half = scenarios.scenario_arena(scene_set)
+    from masac_jax.evaluate import case_params, fixed_case, random_case
+
+    scenarios.get(scene_set)
+    default_n = scenarios.scenario_arena(scene_set)[0]
     n = default_n if num_robots is None else int(num_robots)
     _check_team(scene_set, n)
-    over = env_overrides(base)
-    over["arena_half_size"] = half
+    steps = 100 if episode_length is None else int(episode_length)
+    std = random_case(n) if scene_set == "random" else fixed_case(scene_set, n, steps)
+    params = case_params(std, base)
     if episode_length is not None:
-        over["episode_length"] = int(episode_length)
-    return Case(scene_set, EnvParams(num_robots=n, **over), episodes, jitter)
+        params = params.replace(episode_length=int(episode_length))
+    return Case(scene_set, params, episodes, jitter)
 
 
 def _check_team(scene_set: str, n: int) -> None:

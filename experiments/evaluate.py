@@ -54,7 +54,10 @@ METHODS = ("masac", "orca", "orca_tuned", "scripted") + NOT_IMPLEMENTED
 rows."""
 DEFAULT_METHODS = ("masac", "orca", "orca_tuned") + NOT_IMPLEMENTED
 DEFAULT_SCENES = ("one_sided", "bilateral")
-QUICK = {"episodes": 8, "scene_steps": 60}
+DEFAULT_TEAM_SIZES = (3, 6, 12, 24)
+"""Table III's team sizes: random scenes in the 2 m arena for 3 and 6 robots, the 3 m arena for
+12, the same density for 24 (``masac_jax.evaluate.random_case``)."""
+QUICK = {"episodes": 8, "scene_steps": 60, "scene_episodes": 2}
 """``--quick``: the settings of a small fast run (the test suite's)."""
 
 
@@ -96,14 +99,14 @@ def run(
     out: Path = Path("out/eval"),
     runs: Path | None = None,
     policy_dir: Path | None = None,
-    episodes: int = 100,
-    team_sizes: tuple[int, ...] = (3,),
+    episodes: int = 500,
+    team_sizes: tuple[int, ...] = DEFAULT_TEAM_SIZES,
     methods: tuple[str, ...] = DEFAULT_METHODS,
     scenes: tuple[str, ...] = DEFAULT_SCENES,
     fig6_scene: str = "crossing",
-    scene_steps: int = 100,
-    scene_episodes: int = 1,
-    scene_jitter: float = 0.0,
+    scene_steps: int | None = None,
+    scene_episodes: int = 20,
+    scene_jitter: float = 0.05,
     table5_frontend: str = "masac",
     backends: tuple[str, ...] | None = None,
     backend_options: dict[str, Any] | None = None,
@@ -123,11 +126,9 @@ def run(
     scenes = tuple(validate_names("scenario", list(scenes), FIXED_SCENES))
     validate_names("scenario", [fig6_scene], FIXED_SCENES)
     backends = tuple(validate_names("back-end", list(backends or qp.METHODS), qp.METHODS))
-    counts = [
-        ("episodes", episodes),
-        ("scene_steps", scene_steps),
-        ("scene_episodes", scene_episodes),
-    ]
+    counts = [("episodes", episodes), ("scene_episodes", scene_episodes)]
+    if scene_steps is not None:
+        counts.append(("scene_steps", scene_steps))
     counts += [("team size", n) for n in team_sizes]
     for name, v in counts:
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -249,12 +250,13 @@ def _parser():
         "--episodes",
         type=int,
         default=None,
-        help=f"random scenes per team size (default 100; --quick: {QUICK['episodes']})",
+        help=f"random test scenes per team size (default 500; --quick: {QUICK['episodes']})",
     )
     ap.add_argument(
         "--team-sizes",
-        default="3",
-        help="comma-separated team sizes of Table III's random scenes (default 3)",
+        default=",".join(map(str, DEFAULT_TEAM_SIZES)),
+        help="comma-separated team sizes of Table III's random scenes (default "
+        f"{','.join(map(str, DEFAULT_TEAM_SIZES))}; arenas of masac_jax.evaluate.random_case)",
     )
     ap.add_argument(
         "--methods",
@@ -274,16 +276,20 @@ def _parser():
         "--scene-steps",
         type=int,
         default=None,
-        help=f"episode length on the fixed scenes (default 100; --quick: {QUICK['scene_steps']})",
+        help="episode length on the fixed scenes (default: the standard case's, "
+        f"masac_jax.evaluate.CASES; --quick: {QUICK['scene_steps']})",
     )
     ap.add_argument(
-        "--scene-episodes", type=int, default=1, help="episodes per fixed scene (default 1)"
+        "--scene-episodes",
+        type=int,
+        default=None,
+        help="jittered episodes per fixed scene (default 20; --quick: 2)",
     )
     ap.add_argument(
         "--scene-jitter",
         type=float,
-        default=0.0,
-        help="uniform noise (m) on the fixed scenes' starts and goals (default 0: exact)",
+        default=0.05,
+        help="uniform noise (m) on the fixed scenes' starts and goals (default 0.05; 0: exact)",
     )
     ap.add_argument(
         "--table5-frontend",
@@ -320,13 +326,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         out=a.out,
         runs=a.runs,
         policy_dir=a.policy_dir,
-        episodes=pick(a.episodes, "episodes", 100),
+        episodes=pick(a.episodes, "episodes", 500),
         team_sizes=team_sizes,
         methods=tuple(split_names(a.methods)),
         scenes=tuple(split_names(a.scenes)),
         fig6_scene=a.fig6_scene,
-        scene_steps=pick(a.scene_steps, "scene_steps", 100),
-        scene_episodes=a.scene_episodes,
+        scene_steps=pick(a.scene_steps, "scene_steps", None),
+        scene_episodes=pick(a.scene_episodes, "scene_episodes", 20),
         scene_jitter=a.scene_jitter,
         table5_frontend=a.table5_frontend,
         backends=tuple(split_names(a.backends)) if a.backends else None,

@@ -221,7 +221,7 @@ def evaluate_seeds(run_dir: Path, seeds: int, cases: Sequence[Case]) -> dict[str
     """Every seed of a training run on each case, vmapped over seeds: per case, each seed's
     summary and the spread (mean, std, min, max) over seeds."""
     from masac_jax.frontends import as_controller
-    from masac_jax.policy import Policy, load_policy
+    from masac_jax.policy import load_policy
 
     pols = [load_policy(run_dir, seed=s) for s in range(seeds)]
     p0 = pols[0]
@@ -232,9 +232,7 @@ def evaluate_seeds(run_dir: Path, seeds: int, cases: Sequence[Case]) -> dict[str
         keys = _rollout_keys(case.episodes)
 
         def one(actor_params, case=case, starts=starts, goals=goals, keys=keys):
-            pol = Policy(
-                actor_params, p0.actor_hidden, p0.obs_params, p0.log_std_min, p0.log_std_max
-            )
+            pol = p0.with_params(actor_params)
             return _episodes_fn(as_controller(pol, case.params), case.params)(starts, goals, keys)
 
         r, m = jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(stacked))

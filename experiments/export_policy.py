@@ -3,7 +3,8 @@
     python -m experiments.export_policy RUN_DIR --out DIR [--seed S] [--step CHUNK]
 
 Writes ``actor_params.npz``, ``policy.json`` and ``eval.json``: the deterministic policy's Table III
-metrics on the 100 held-out random 3-robot scenes and on the one_sided(6) and bilateral(12) scenes.
+metrics on 100 test scenes of each of ``REPORT_CASES`` (random scenes of 3, 6 and 12 robots and
+the jittered fixed scenes).
 ``--out`` is required, so the shipped policy (``masac_jax/pretrained``) is replaced only when
 asked for by name. The shipped policy was produced by ``python -m experiments.train --preset cpu
 --seeds 1 --out runs/cpu --eval-every-chunks 4`` followed by ``python -m
@@ -17,23 +18,25 @@ from pathlib import Path
 
 import jax
 
-from envs import scenarios
 from experiments._cli import command, parser
-from masac_jax.evaluate import evaluate
+from masac_jax.evaluate import CASES, evaluate_case
 from masac_jax.policy import Policy, load_policy
 
+REPORT_CASES = ("random3", "random6", "random12", "crossing", "one_sided6", "bilateral12")
+"""The cases of ``eval.json`` (``masac_jax.evaluate.CASES``)."""
 
-def policy_report(policy: Policy, episodes: int = 100) -> dict:
-    """Table III metrics of ``policy`` on the held-out random scenes and the scaled scenes."""
+
+def policy_report(policy: Policy, episodes: int = 100, split: str = "test") -> dict:
+    """Table III metrics of ``policy`` on ``episodes`` scenes of each of ``REPORT_CASES``."""
     out = {}
-    for name, num in (("random", episodes), ("crossing", 1), ("one_sided", 1), ("bilateral", 1)):
-        n, h = scenarios.scenario_arena(name)
-        params = policy.env_params(n, arena_half_size=h)
+    for name in REPORT_CASES:
+        case = CASES[name]
+        base = policy.env_params(case.num_robots)
         m = jax.jit(
-            lambda p=params, name=name, num=num: evaluate(policy.controller, p, num, name)
+            lambda c=name, b=base: evaluate_case(policy.controller, c, b, episodes, split)
         )()
         out[name] = {k: float(v) for k, v in m.items()}
-        out[name]["episodes"] = num
+        out[name].update(episodes=episodes, split=split)
     return out
 
 

@@ -25,6 +25,7 @@ from envs import EnvParams, EnvState, MultiRobotEnv, scenarios
 __all__ = [
     "CASES",
     "EVAL_SEED",
+    "REFERENCE_DENSITY",
     "VAL_SEED",
     "EvalCase",
     "Rollout",
@@ -34,6 +35,8 @@ __all__ = [
     "eval_scenes",
     "evaluate",
     "evaluate_case",
+    "fixed_case",
+    "random_case",
     "rollout",
     "summarize",
 ]
@@ -86,6 +89,28 @@ CASES: dict[str, EvalCase] = {
 }
 """The standard cases: held-out random scenes by team size (2 m arena for 3 and 6 robots, 3 m for
 12, the same density for 24 and 100) and the jittered fixed scenes of Fig. 6 and Fig. 7."""
+
+
+REFERENCE_DENSITY = 12 / 9
+"""Robots per m^2 of the 12-robot, 3 m case; other team sizes' random cases use it too."""
+
+
+def random_case(num_robots: int) -> EvalCase:
+    """The random case of a team size: the standard one (``CASES["randomN"]``) if there is one,
+    else the arena holding the team at ``REFERENCE_DENSITY`` (at least the 2 m arena) with an
+    episode length that grows with the arena (50 steps per 2 m of side, in tens)."""
+    if f"random{num_robots}" in CASES:
+        return CASES[f"random{num_robots}"]
+    half = scenarios.density_arena(num_robots, REFERENCE_DENSITY)
+    return EvalCase("random", num_robots, round(half, 4), int(10 * math.ceil(5 * half)))
+
+
+def fixed_case(scenario: str, num_robots: int | None = None, steps: int = 100) -> EvalCase:
+    """A fixed scene's case in its own arena (``scenarios.scenario_arena``), jittered by 0.05 m:
+    the standard one if there is one (``CASES["one_sided6"]``...), else ``steps`` long."""
+    n = scenarios.scenario_arena(scenario, num_robots)[0]
+    name = scenario if scenario == "crossing" else f"{scenario}{n}"
+    return CASES[name] if name in CASES else _fixed(scenario, n, steps)
 
 
 def case_params(case: EvalCase, base: EnvParams) -> EnvParams:

@@ -37,6 +37,7 @@ OBS_FIELDS = (
     "num_neighbors",
     "index_slots",
     "observe_neighbor_velocity",
+    "observe_neighbor_gap",
     "sensing_radius",
     "goal_obs_clip",
     "safe_distance",
@@ -97,6 +98,14 @@ class Policy:
             raise ValueError(f"env_fields has unknown EnvParams fields {sorted(unknown)}")
         self.obs_dim = obs_dim(self.env_params(1))
         self.info = dict(info or {})
+
+    def with_params(self, actor_params: Any) -> Policy:
+        """The same policy (kind, widths, fields, info) with other actor parameters (e.g. traced
+        ones, to ``vmap`` over the seeds of a run)."""
+        out = object.__new__(Policy)
+        out.__dict__.update(self.__dict__)
+        out.actor_params = actor_params
+        return out
 
     @property
     def obs_params(self) -> dict[str, Any]:

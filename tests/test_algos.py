@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from configs import TINY, allclose, make_batch
 
 from masac_jax.algos import ALGORITHMS, make_algorithm
 from masac_jax.algos.common import make_critics
@@ -16,7 +17,6 @@ from masac_jax.algos.maac import make_maac_losses
 from masac_jax.config import PRESETS
 from masac_jax.evaluate import EvalCase, evaluate_case
 from masac_jax.train import make_train
-from tests.test_masac import TINY, _allclose, _batch
 
 BASELINES = {
     "maddpg": dict(algorithm="maddpg"),
@@ -46,7 +46,7 @@ def test_deterministic_policy_gradient_follows_the_critic(name):
     hp = cfg.default_hparams()
     st = jax.jit(algo.init)(jax.random.PRNGKey(0), hp)
     critics = make_critics(cfg, heads=2 if name == "matd3" else 1)
-    batch = _batch(jax.random.PRNGKey(1))
+    batch = make_batch(jax.random.PRNGKey(1))
     inp = batch.critic_input()
 
     @jax.jit
@@ -67,10 +67,10 @@ def test_target_actor_is_polyak_averaged(name):
     algo = make_algorithm(cfg)
     hp = cfg.default_hparams()
     st = jax.jit(algo.init)(jax.random.PRNGKey(0), hp)
-    new, _ = jax.jit(algo.update)(st, _batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2), hp)
+    new, _ = jax.jit(algo.update)(st, make_batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2), hp)
     want = jax.tree.map(lambda a, t: 0.5 * a + 0.5 * t, new.actor_params, st.target_actor_params)
-    assert _allclose(new.target_actor_params, want)
-    assert not _allclose(new.target_actor_params, st.target_actor_params, atol=0)
+    assert allclose(new.target_actor_params, want)
+    assert not allclose(new.target_actor_params, st.target_actor_params, atol=0)
 
 
 def test_matd3_delays_actor_and_targets():
@@ -78,13 +78,13 @@ def test_matd3_delays_actor_and_targets():
     algo = make_algorithm(cfg)
     hp = cfg.default_hparams()
     st = jax.jit(algo.init)(jax.random.PRNGKey(0), hp)
-    batch = _batch(jax.random.PRNGKey(1))
+    batch = make_batch(jax.random.PRNGKey(1))
     upd = jax.jit(algo.update)
     moved_actor = moved_target = 0
     for i in range(7):
         new, m = upd(st, batch, jax.random.PRNGKey(10 + i), hp)
-        moved_actor += not _allclose(new.actor_params, st.actor_params, atol=0)
-        moved_target += not _allclose(new.target_critic_params, st.target_critic_params, atol=0)
+        moved_actor += not allclose(new.actor_params, st.actor_params, atol=0)
+        moved_target += not allclose(new.target_critic_params, st.target_critic_params, atol=0)
         st = new
     assert moved_actor == moved_target == 3  # updates 0, 3, 6 of 7
     assert int(st.actor_updates) == 3 and int(st.updates) == 7
@@ -119,7 +119,7 @@ def test_maac_counterfactual_baseline_marginalizes_own_action():
     st = jax.jit(algo.init)(jax.random.PRNGKey(0), cfg.default_hparams())
     critics = make_critics(cfg, heads=1)
     _, _, baseline = make_maac_losses(algo.actors, critics, 16)
-    batch = _batch(jax.random.PRNGKey(1))
+    batch = make_batch(jax.random.PRNGKey(1))
     key = jax.random.PRNGKey(5)
 
     @jax.jit
@@ -135,9 +135,9 @@ def test_maac_counterfactual_baseline_marginalizes_own_action():
     b, direct = both(batch)
     moved = batch.replace(action=batch.action.at[:, 0].set(-batch.action[:, 0]))
     b2, _ = both(moved)
-    np.testing.assert_allclose(b[:, 0], b2[:, 0], atol=1e-6)
+    np.testing.assertallclose(b[:, 0], b2[:, 0], atol=1e-6)
     assert not np.allclose(b[:, 1:], b2[:, 1:], atol=1e-6)
-    np.testing.assert_allclose(b, direct, atol=1e-5)
+    np.testing.assertallclose(b, direct, atol=1e-5)
 
 
 @pytest.mark.parametrize("name", sorted(BASELINES))
@@ -152,8 +152,8 @@ def test_baseline_trains_deterministically_with_finite_metrics(name):
     for leaf in jax.tree.leaves(m1):
         assert np.all(np.isfinite(leaf))
     a = lambda s: tr.algorithm.actor_params(s.algo)
-    assert _allclose(a(s1), a(s2), atol=0)
-    assert not _allclose(a(s1), a(s3), atol=1e-6)
+    assert allclose(a(s1), a(s2), atol=0)
+    assert not allclose(a(s1), a(s3), atol=1e-6)
     assert int(tr.algorithm.updates(s1.algo)) == cfg.num_iters * cfg.updates_per_iter
 
 

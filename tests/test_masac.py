@@ -8,84 +8,22 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from configs import LOCAL, MIXED, TINY, allclose, init_algo, make_batch
 
 from envs import EnvParams, MultiRobotEnv
 from masac_jax.algos import ALGORITHMS, make_algorithm
 from masac_jax.algos.masac import make_losses
-from masac_jax.buffer import Transition, buffer_add, buffer_init, buffer_sample
-from masac_jax.config import PRESETS, TrainConfig, config_from_dict, config_to_dict
+from masac_jax.buffer import buffer_add, buffer_init, buffer_sample
+from masac_jax.config import PRESETS, config_from_dict, config_to_dict
 from masac_jax.evaluate import CASES, evaluate_case
 from masac_jax.networks import CriticInput
 from masac_jax.train import make_train
-
-TINY = TrainConfig(
-    num_envs=4,
-    total_env_steps=4 * 40 + 64,
-    warmup_env_steps=64,
-    iters_per_chunk=20,
-    buffer_size=512,
-    batch_size=32,
-    actor_hidden=(16,),
-    critic_hidden=(16, 16),
-    critic_embed=8,
-    attention_heads=2,
-    eval_episodes=4,
-    eval_cases=("random3",),
-)
-# Padded: teams of 2..5 robots in 5 slots, arenas sized by density.
-MIXED = dataclasses.replace(
-    TINY,
-    env=EnvParams(
-        num_robots=5, min_team_size=2, density_min=0.75, density_max=1.5, episode_length=10
-    ),
-    eval_cases=("random3", "random6"),
-)
-LOCAL = ("knn", "deepsets", "attention")
-
-
-def _batch(key, config=TINY, b=8) -> Transition:
-    """One transition per world of ``b`` fresh worlds stepped with random actions."""
-    return _batch_jit(key, config.env, b)
-
-
-def _transition(key, p: EnvParams, b: int) -> Transition:
-    env = MultiRobotEnv()
-    ks = jax.random.split(key, 3)
-    obs, st = env.reset_batch(ks[0], p, b)
-    a = jax.random.uniform(ks[1], (b, p.num_robots, 2), minval=-1, maxval=1)
-    _, _, r, te, _, info = env.step_batch(ks[2], st, a, p)
-    fin = info["final_state"]
-    return Transition(
-        obs=obs,
-        action=a,
-        reward=r,
-        next_obs=info["final_obs"],
-        terminated=te,
-        pos=st.pos,
-        vel=st.vel,
-        next_pos=fin.pos,
-        next_vel=fin.vel,
-        goal=st.goal,
-        active=st.active,
-    )
-
-
-_batch_jit = jax.jit(_transition, static_argnums=(2,))
-
-
-def _algo(config):
-    algo = make_algorithm(config)
-    return algo, jax.jit(algo.init)(jax.random.PRNGKey(0), config.default_hparams())
 
 
 def _critics(config):
     from masac_jax.algos.common import make_critics
 
     return make_critics(config, heads=2)
-
-
-def _allclose(a, b, atol=1e-6) -> bool:
-    return all(jax.tree.leaves(jax.tree.map(lambda x, y: np.allclose(x, y, atol=atol), a, b)))
 
 
 def test_presets_paper_matches_table_ii():
@@ -155,7 +93,7 @@ def test_config_roundtrip_and_validation():
 
 
 def test_buffer_ring_wraps_and_samples_only_filled_rows():
-    example = jax.tree.map(lambda x: x[0], _batch(jax.random.PRNGKey(0), b=2))
+    example = jax.tree.map(lambda x: x[0], make_batch(jax.random.PRNGKey(0), b=2))
     buf = buffer_init(example, 6)
     fill = lambda i: jax.tree.map(lambda x: jnp.full((2,) + x.shape, i, x.dtype), example)
     buf = buffer_add(buf, fill(1))  # partly filled: 2 of 6 rows
@@ -172,9 +110,9 @@ def test_buffer_ring_wraps_and_samples_only_filled_rows():
 @pytest.mark.parametrize("critic", LOCAL + ("per_robot", "team"))
 def test_critic_target_bootstraps_truncation_not_termination(critic):
     cfg = dataclasses.replace(TINY, critic=critic)
-    algo, st = _algo(cfg)
+    algo, st = init_algo(cfg)
     critic_loss, _, _ = make_losses(algo.actors, _critics(cfg), -2.0)
-    batch = _batch(jax.random.PRNGKey(1))
+    batch = make_batch(jax.random.PRNGKey(1))
     other_target = jax.tree.map(lambda x: x + 0.5, st.target_critic_params)
     hp = cfg.default_hparams()
 
@@ -194,9 +132,9 @@ def test_actor_loss_replaces_only_own_action(critic):
     """Robot i's term of the actor loss must not depend on its own stored action (Eq. (9)
     replaces it with the fresh one), but does depend on the others' stored actions."""
     cfg = dataclasses.replace(TINY, critic=critic)
-    algo, st = _algo(cfg)
+    algo, st = init_algo(cfg)
     critics = _critics(cfg)
-    batch = _batch(jax.random.PRNGKey(1))
+    batch = make_batch(jax.random.PRNGKey(1))
     fresh = jax.random.uniform(jax.random.PRNGKey(3), batch.action.shape, minval=-1, maxval=1)
     inp = batch.critic_input()
 
@@ -205,10 +143,10 @@ def test_actor_loss_replaces_only_own_action(critic):
 
     moved = batch.action.at[:, 0].set(-batch.action[:, 0])
     q0, q1 = q_own(batch.action), q_own(moved)
-    np.testing.assert_allclose(q0[..., 0], q1[..., 0], atol=1e-6)
+    np.testing.assertallclose(q0[..., 0], q1[..., 0], atol=1e-6)
     assert not np.allclose(q0[..., 1:], q1[..., 1:], atol=1e-6)
     # and q_own with fresh == stored is the plain Q of the joint action
-    np.testing.assert_allclose(
+    np.testing.assertallclose(
         jax.jit(critics.q_own)(st.critic_params, inp, batch.action, batch.action),
         jax.jit(critics.q)(st.critic_params, inp, batch.action),
         atol=1e-5,
@@ -220,9 +158,9 @@ def test_masked_slot_never_changes_actor_or_critic_output(critic):
     """Whatever an inactive slot holds (state, observation, action), the active robots' actions
     and Q values are unchanged."""
     cfg = dataclasses.replace(MIXED, critic=critic)
-    algo, st = _algo(cfg)
+    algo, st = init_algo(cfg)
     critics = _critics(cfg)
-    b = _batch(jax.random.PRNGKey(4), cfg, b=16)
+    b = make_batch(jax.random.PRNGKey(4), cfg, b=16)
     act = b.active.at[:, -2:].set(False).at[:, :2].set(True)  # slots 3, 4 inactive everywhere
     b = b.replace(active=act)
     inp = b.critic_input()
@@ -240,10 +178,10 @@ def test_masked_slot_never_changes_actor_or_critic_output(critic):
     q = jax.jit(critics.q)(st.critic_params, inp, b.action)
     q2 = jax.jit(critics.q)(st.critic_params, garbage, action2)
     keep = np.broadcast_to(np.asarray(act), q.shape)
-    np.testing.assert_allclose(np.asarray(q)[keep], np.asarray(q2)[keep], atol=1e-5)
+    np.testing.assertallclose(np.asarray(q)[keep], np.asarray(q2)[keep], atol=1e-5)
     a1 = jax.jit(algo.actors.deterministic)(st.actor_params, inp.obs)
     a2 = jax.jit(algo.actors.deterministic)(st.actor_params, garbage.obs)
-    np.testing.assert_allclose(a1[act], a2[act], atol=1e-6)
+    np.testing.assertallclose(a1[act], a2[act], atol=1e-6)
 
 
 @pytest.mark.parametrize("critic", LOCAL)
@@ -251,24 +189,24 @@ def test_local_critic_follows_a_swap_of_two_robots(critic):
     """Swapping the slots of two robots swaps their Q values (a transposition, not a cyclic
     relabelling)."""
     cfg = dataclasses.replace(TINY, critic=critic)
-    _, st = _algo(cfg)
+    _, st = init_algo(cfg)
     critics = _critics(cfg)
-    b = _batch(jax.random.PRNGKey(1))
+    b = make_batch(jax.random.PRNGKey(1))
     perm = jnp.array([1, 0, 2])
     sw = lambda x: x[:, perm]
     inp = b.critic_input()
     inp_p = CriticInput(*(sw(x) for x in inp))
     q = jax.jit(critics.q)(st.critic_params, inp, b.action)
     qp = jax.jit(critics.q)(st.critic_params, inp_p, sw(b.action))
-    np.testing.assert_allclose(qp, q[..., perm], atol=1e-5)
+    np.testing.assertallclose(qp, q[..., perm], atol=1e-5)
     assert not np.allclose(q[..., 0], q[..., 1], atol=1e-4)  # the two robots do differ
 
 
 def test_attention_weights_sum_to_one_over_active_others():
     cfg = dataclasses.replace(MIXED, critic="attention")
-    _, st = _algo(cfg)
+    _, st = init_algo(cfg)
     critics = _critics(cfg)
-    b = _batch(jax.random.PRNGKey(6), cfg, b=16)
+    b = make_batch(jax.random.PRNGKey(6), cfg, b=16)
     w = jax.jit(critics.attention_weights)(st.critic_params, b.critic_input(), b.action)
     w = np.asarray(w)  # [2, B, H, N, N]
     act = np.asarray(b.active)
@@ -276,13 +214,13 @@ def test_attention_weights_sum_to_one_over_active_others():
     assert np.all(w[:, ~np.broadcast_to(others, w.shape[1:])] == 0)
     rows = w.sum(-1)  # [2, B, H, N]
     has = (act.sum(-1)[:, None, None] > 1) & act[:, None, :]
-    np.testing.assert_allclose(rows[:, np.broadcast_to(has, rows.shape[1:])], 1.0, atol=1e-5)
+    np.testing.assertallclose(rows[:, np.broadcast_to(has, rows.shape[1:])], 1.0, atol=1e-5)
 
 
 def test_temperature_moves_towards_target_entropy():
     """Eq. (14): entropy above the target lowers alpha, below it raises alpha."""
     cfg = TINY
-    algo, st = _algo(cfg)
+    algo, st = init_algo(cfg)
     _, _, alpha_loss = make_losses(algo.actors, _critics(cfg), -2.0)
     active = jnp.ones((8, 3), bool)
     grad = jax.jit(lambda logp: jax.grad(lambda la: alpha_loss(la, logp, active)[0])(st.log_alpha))
@@ -298,8 +236,8 @@ def test_temperature_moves_towards_target_entropy():
 
 def test_update_polyak_averages_targets_and_delays_the_actor():
     cfg = dataclasses.replace(TINY, tau=0.25, actor_delay=3)
-    algo, st = _algo(cfg)
-    batch = _batch(jax.random.PRNGKey(1))
+    algo, st = init_algo(cfg)
+    batch = make_batch(jax.random.PRNGKey(1))
     hp = cfg.default_hparams()
     upd = jax.jit(algo.update)
     actor_changes = 0
@@ -308,8 +246,8 @@ def test_update_polyak_averages_targets_and_delays_the_actor():
         want = jax.tree.map(
             lambda c, t: 0.25 * c + 0.75 * t, new.critic_params, st.target_critic_params
         )
-        assert _allclose(new.target_critic_params, want, atol=1e-6)
-        actor_changes += not _allclose(new.actor_params, st.actor_params, atol=0)
+        assert allclose(new.target_critic_params, want, atol=1e-6)
+        actor_changes += not allclose(new.actor_params, st.actor_params, atol=0)
         st = new
     assert actor_changes == 2 and int(st.updates) == 6  # updates 0 and 3 of 6
 
@@ -333,7 +271,7 @@ def test_train_shapes_finite_and_deterministic(tiny_run):
         assert np.all(np.isfinite(leaf))
     assert int(s1.env_steps) == TINY.warmup_iters * 4 + TINY.num_iters * 4
     assert int(s1.algo.updates) == TINY.num_iters * TINY.updates_per_iter
-    assert _allclose(s1.algo.actor_params, s2.algo.actor_params, atol=0)
+    assert allclose(s1.algo.actor_params, s2.algo.actor_params, atol=0)
     differ = jax.tree.map(
         lambda a, b: np.array_equal(a, b), s1.algo.actor_params, s3.algo.actor_params
     )
@@ -366,7 +304,7 @@ def test_trainer_stores_terminated_and_pre_reset_next_state():
             vel=jnp.asarray(d.next_vel[end][w]),
             goal=jnp.asarray(d.goal[end][w]),
         )
-        np.testing.assert_allclose(env.get_obs(st, cfg.env), d.next_obs[end][w], atol=1e-6)
+        np.testing.assertallclose(env.get_obs(st, cfg.env), d.next_obs[end][w], atol=1e-6)
 
 
 def test_vmap_over_seeds_and_alpha_init(tiny_run):
@@ -381,7 +319,7 @@ def test_vmap_over_seeds_and_alpha_init(tiny_run):
     # Seed/alpha 0 of the vmapped program equals the unbatched run.
     single, _ = jax.jit(tr.train)(keys[0], jax.tree.map(lambda v: v[0], hps))
     first = jax.tree.map(lambda x: x[0], states.algo.actor_params)
-    assert _allclose(first, single.algo.actor_params, atol=1e-5)
+    assert allclose(first, single.algo.actor_params, atol=1e-5)
 
 
 def test_chunk_compiles_once(tiny_run):
@@ -410,11 +348,11 @@ def test_evaluate_uses_validation_scenes_and_deterministic_actions(tiny_run):
     m_test = evaluate_case(det, "random3", TINY.env, TINY.eval_episodes, split="test")
     m_smp = evaluate_case(sampled, "random3", TINY.env, TINY.eval_episodes, split="val")
     for k in ("success", "total_distance", "total_time", "collisions", "min_distance"):
-        np.testing.assert_allclose(ev[f"random3/{k}"], m_det[k], rtol=1e-6)
-        np.testing.assert_allclose(ev[k], m_det[k], rtol=1e-6)  # one case: mean = the case
+        np.testing.assertallclose(ev[f"random3/{k}"], m_det[k], rtol=1e-6)
+        np.testing.assertallclose(ev[k], m_det[k], rtol=1e-6)  # one case: mean = the case
     assert float(ev["total_distance"]) != float(m_smp["total_distance"])
     assert float(ev["total_distance"]) != float(m_test["total_distance"])  # other scenes
-    np.testing.assert_allclose(ev["score"], ev["success"] - ev["collision_episode"])
+    np.testing.assertallclose(ev["score"], ev["success"] - ev["collision_episode"])
 
 
 def test_tiny_mixed_team_training_run():

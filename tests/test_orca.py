@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs import EnvParams, EnvState, obs_dim, scenarios
+from envs import EnvParams, MultiRobotEnv, obs_dim, scenarios
 from masac_jax.baselines.orca import WORLD_TUNED, ORCAController, world_config
 from masac_jax.baselines.rvo2 import ORCAConfig, rollout_holonomic
 from masac_jax.evaluate import rollout
@@ -86,7 +86,7 @@ def test_world_config_and_controller_interface():
     assert world_config(PARAMS3, margin=0.02).radius == pytest.approx(0.17)
     ctrl = ORCAController(PARAMS3)
     starts, goals = scenarios.crossing()
-    state = EnvState(pos=starts, vel=jnp.zeros_like(starts), goal=goals, time=jnp.array(0))
+    _, state = MultiRobotEnv().reset_to(starts, goals, EnvParams(num_robots=3))
     obs = jnp.ones((3, obs_dim(PARAMS3)))
     a = jax.jit(ctrl.controller)(jax.random.key(0), obs, state)
     assert a.shape == (3, 2) and bool(jnp.all(jnp.abs(a) <= 1.0))

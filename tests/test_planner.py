@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from policies import OBS, random_policy
+from policies import FIELDS, random_policy
 
 import qp
 from envs import EnvParams, scenarios
@@ -127,7 +127,7 @@ def test_save_and_load_round_trip_exactly(batch, tmp_path):
 
 def test_decentralized_execution(policy):
     """Robot 0's first move depends only on what robot 0 senses."""
-    obs = dict(OBS, sensing_radius=0.6, num_neighbors=1)
+    obs = dict(FIELDS, sensing_radius=0.6, num_neighbors=1)
     pol = random_policy(obs, seed=1)
     planner = HybridPlanner(pol, backend="polyline")
     starts = np.array([[-0.8, -0.8], [-0.3, -0.8], [0.7, 0.7]], np.float32)

@@ -9,10 +9,10 @@ import json
 import jax
 import numpy as np
 import pytest
+from configs import TINY
 
 from masac_jax.algos import make_algorithm
 from masac_jax.policy import DYNAMICS_FIELDS, OBS_FIELDS, Policy, load_pretrained
-from tests.test_masac import TINY
 
 
 def _policy(kind: str) -> Policy:

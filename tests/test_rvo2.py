@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs import EnvParams, EnvState, obs_dim, scenarios
+from envs import EnvParams, MultiRobotEnv, obs_dim, scenarios
 from masac_jax.baselines import rvo2
 from masac_jax.baselines.orca import ORCAController, world_config
 from masac_jax.baselines.rvo2 import ORCAConfig, orca_velocities, rollout_holonomic
@@ -226,7 +226,7 @@ def test_world_controller_tracks_rvo2_velocity_where_reachable():
     params = EnvParams(num_robots=3)
     cfg = world_config(params)
     starts, goals = scenarios.crossing()
-    state = EnvState(pos=starts, vel=jnp.zeros_like(starts), goal=goals, time=jnp.array(0))
+    _, state = MultiRobotEnv().reset_to(starts, goals, EnvParams(num_robots=3))
     obs = jnp.ones((3, obs_dim(params)))
     a = jax.jit(ORCAController(params).controller)(jax.random.key(0), obs, state)
     sim = _sim(cfg, np.asarray(state.pos))
