@@ -11,7 +11,7 @@ the global state for the centralized critic is Eq. (12).
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -69,7 +69,7 @@ class EnvParams:
     """Safety-margin threshold of Eq. (13): penalized while ``0 <= |p_i - p_j| - safe < r_th``."""
     episode_length: int = struct.field(pytree_node=False, default=50)
     """Time limit in steps (static); reaching it is a truncation, not a termination."""
-    obs_mode: str = struct.field(pytree_node=False, default="relative")
+    obs_mode: Literal["relative", "paper"] = struct.field(pytree_node=False, default="relative")
     """``"relative"``: everything relative to the robot (own velocity, goal offset, distances to
     the four walls, the k nearest visible neighbours' relative positions and velocities), so the
     observation means the same in any arena and team; ``"paper"``: Eq. (11) as printed (index

@@ -77,7 +77,7 @@ def _caption(case: dict[str, Any]) -> str:
         scenes = f"{case['scene_set']}({n}), {e} episode{'s' if e > 1 else ''}"
         if case["jitter"]:
             scenes += f" jittered by {case['jitter']} m"
-    return f"{scenes}, arena half-size {case['arena_half_size']} m, {t}-step episodes"
+    return f"{scenes}, arena half-size {case['arena_half_size']:.2f} m, {t}-step episodes"
 
 
 def _method_table(

@@ -57,6 +57,13 @@ class RunOptions:
     """The TrainConfig preset that sets every field's default (with --resume: the run's own)."""
     seeds: int = 1
     """Seeds trained side by side in one vmapped program (seed s uses key PRNGKey(seed + s))."""
+    alpha_inits: tuple[float, ...] = ()
+    """Train every seed at each of these initial temperatures, all in the same vmapped program
+    (the alpha-init ablation): member ``a * seeds + s`` has ``alpha_inits[a]`` and seed ``s``.
+    Empty: the config's ``alpha_init`` only."""
+    algo: str | None = None
+    """Shorthand for --algorithm that also applies the learner's own defaults
+    (``masac_jax.algos.LEARNER_DEFAULTS``, e.g. the attention critic of maac); later flags win."""
     out: Path | None = None
     """Run directory (default: runs/PRESET-TIMESTAMP; required with --resume or processes)."""
     resume: bool = False
@@ -108,6 +115,7 @@ def parse(argv: list[str]) -> tuple[RunOptions, TrainConfig]:
     pre.add_argument("--preset", choices=PRESET_NAMES, default=None)
     pre.add_argument("--out", type=Path, default=None)
     pre.add_argument("--resume", action="store_true")
+    pre.add_argument("--algo", default=None)
     known, _ = pre.parse_known_args(argv)
     stored = None
     if known.resume and not {"-h", "--help"} & set(argv):
@@ -116,10 +124,18 @@ def parse(argv: list[str]) -> tuple[RunOptions, TrainConfig]:
         stored = _stored_run(known.out)
         config = config_from_dict(stored["config"])
         preset = known.preset or stored.get("preset") or "cpu"
-        defaults = RunOptions(preset=preset, seeds=int(stored["num_seeds"]))
+        defaults = RunOptions(
+            preset=preset,
+            seeds=int(stored.get("seeds", stored["num_seeds"])),
+            alpha_inits=tuple(stored.get("alpha_inits") or ()),
+        )
     else:
         preset = known.preset or "cpu"
         config, defaults = PRESETS[preset], RunOptions(preset=preset)
+        if known.algo is not None:
+            from masac_jax.algos import learner_config
+
+            config = learner_config(config, known.algo)
     args = tyro.cli(
         _Args,
         default=_Args(defaults, config),
@@ -130,10 +146,18 @@ def parse(argv: list[str]) -> tuple[RunOptions, TrainConfig]:
     opts, config = args.run, args.config
     if opts.seeds < 1:
         raise ValueError(f"--seeds must be >= 1, got {opts.seeds}")
+    if any(not (a > 0 and math.isfinite(a)) for a in opts.alpha_inits):
+        raise ValueError(f"--alpha-inits must be positive, got {list(opts.alpha_inits)}")
     if stored is not None:
         diff = config_mismatch(stored["config"], config_to_dict(config), source="config.json")
-        if opts.seeds != int(stored["num_seeds"]):
-            diff.append(f"num_seeds (config.json: {stored['num_seeds']}, now: {opts.seeds})")
+        stored_seeds = int(stored.get("seeds", stored["num_seeds"]))
+        if opts.seeds != stored_seeds:
+            diff.append(f"seeds (config.json: {stored_seeds}, now: {opts.seeds})")
+        if list(opts.alpha_inits) != list(stored.get("alpha_inits") or []):
+            diff.append(
+                f"alpha_inits (config.json: {stored.get('alpha_inits')}, "
+                f"now: {list(opts.alpha_inits)})"
+            )
         if known.preset and stored.get("preset") not in (None, known.preset):
             diff.append(f"preset (config.json: {stored['preset']!r}, now: {known.preset!r})")
         if diff:
@@ -222,11 +246,14 @@ def run(
     max_chunks: int | None = None,
     progress: bool = True,
     preset: str | None = None,
+    alpha_inits: tuple[float, ...] = (),
 ) -> RunResult:
-    """Trains ``seeds`` seeds of ``config`` into ``out`` (see the module docstring).
+    """Trains ``seeds`` seeds of ``config`` (at each of ``alpha_inits``, if given) into ``out``
+    (see the module docstring). The vmapped axis holds ``seeds * len(alpha_inits)`` *members*;
+    ``config.json``'s ``num_seeds`` counts them (the index ``load_policy(seed=)`` takes).
 
-    Raises ``ValueError`` when several processes share devices that ``seeds`` is not a multiple
-    of (the seeds could not be split between them).
+    Raises ``ValueError`` when several processes share devices that the member count is not a
+    multiple of (the members could not be split between them).
     """
     import jax
     import jax.numpy as jnp
@@ -240,20 +267,28 @@ def run(
     trainer = make_train(config)  # validates before tracing
     out = Path(out).absolute()
     cfg_dict = config_to_dict(config)
-    meta = {"config": cfg_dict, "num_seeds": seeds, "preset": preset}
+    alphas = [float(a) for a in alpha_inits] or [float(config.alpha_init)]
+    members = seeds * len(alphas)
+    meta = {
+        "config": cfg_dict,
+        "num_seeds": members,
+        "seeds": seeds,
+        "alpha_inits": [float(a) for a in alpha_inits] or None,
+        "preset": preset,
+    }
     lead = jax.process_index() == 0
 
     ndev = jax.device_count()
-    if jax.process_count() > 1 and seeds % ndev:
+    if jax.process_count() > 1 and members % ndev:
         raise ValueError(
-            f"--seeds {seeds} is not a multiple of the {ndev} devices of the "
+            f"--seeds {seeds} ({members} members) is not a multiple of the {ndev} devices of the "
             f"{jax.process_count()} processes, so the seeds cannot be split between them; pass "
             f"a multiple of {ndev}"
         )
     sharding = None
-    if ndev > 1 and seeds % ndev:
+    if ndev > 1 and members % ndev:
         print(
-            f"--seeds {seeds} is not a multiple of the {ndev} devices: training on one device",
+            f"{members} members are not a multiple of the {ndev} devices: training on one device",
             file=sys.stderr,
         )
     elif ndev > 1:
@@ -266,10 +301,12 @@ def run(
             return jnp.asarray(x)
         return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
 
-    keys = place(np.stack([np.asarray(jax.random.PRNGKey(config.seed + s)) for s in range(seeds)]))
+    member_keys = [jax.random.PRNGKey(config.seed + s) for _ in alphas for s in range(seeds)]
+    keys = place(np.stack([np.asarray(k) for k in member_keys]))
     hp = jax.tree.map(
-        lambda v: place(np.full((seeds,), v, np.asarray(v).dtype)), config.default_hparams()
+        lambda v: place(np.full((members,), v, np.asarray(v).dtype)), config.default_hparams()
     )
+    hp = hp.replace(alpha_init=place(np.repeat(np.asarray(alphas, np.float32), seeds)))
     vjit = (
         (lambda f: jax.jit(jax.vmap(f)))
         if sharding is None
@@ -329,7 +366,7 @@ def run(
                 f"lower the learning rates or enable grad_clip and resume from it."
             )
         state = new_state
-        steps_per_s = config.iters_per_chunk * config.env_steps_per_iter * seeds / dt
+        steps_per_s = config.iters_per_chunk * config.env_steps_per_iter * members / dt
         if lead:
             _write_csv(csv_path, _scalar_rows(m, c, steps_per_s, config.num_robots))
         bar.update(1)
@@ -422,6 +459,7 @@ def main(argv: list[str] | None = None) -> RunResult:
         opts.max_chunks,
         progress=opts.progress,
         preset=opts.preset,
+        alpha_inits=opts.alpha_inits,
     )
     s = res.eval["summary"]
     print(

@@ -79,7 +79,7 @@ class TrainConfig:
     """Hidden widths of each decentralized actor (paper: [500, 128])."""
     critic_hidden: tuple[int, ...] = (1024, 512, 300)
     """Hidden widths of each of the twin centralized critics (paper: [1024, 512, 300])."""
-    algorithm: str = "masac"
+    algorithm: Literal["masac", "maddpg", "matd3", "maac"] = "masac"
     """The learner (``masac_jax.algos.ALGORITHMS``): ``masac`` (the paper's), ``maddpg``,
     ``matd3`` or ``maac``."""
     critic: Literal["knn", "deepsets", "attention", "per_robot", "team"] = "knn"
@@ -139,6 +139,16 @@ class TrainConfig:
     """Default of ``HParams.reward_scale`` (paper: "reward scaling", value not given)."""
     grad_clip: float = 0.0
     """Global-norm gradient clip for all networks (0: off)."""
+    curriculum_env_steps: int = 0
+    """Penalty curriculum: over the first this many world-steps the collision and margin weights
+    of Eq. (13) move linearly from ``env``'s to the ``final_*`` values (0: no curriculum). Robots
+    first learn to reach their goals under mild penalties, then to keep apart."""
+    final_collision_penalty: float = -2.0
+    """``EnvParams.collision_penalty`` at the end of the curriculum."""
+    final_margin_penalty: float = -0.2
+    """``EnvParams.margin_penalty`` at the end of the curriculum."""
+    final_margin_slope: float = 1.0
+    """``EnvParams.margin_slope`` at the end of the curriculum."""
     eval_episodes: int = 200
     """Validation scenes per case and evaluation (keys disjoint from training and from the test
     scenes that results are reported on)."""
@@ -217,6 +227,14 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"TrainConfig.{name} must be an int >= 1, got {value!r}")
+        if not isinstance(self.curriculum_env_steps, int) or self.curriculum_env_steps < 0:
+            raise ValueError(
+                "TrainConfig.curriculum_env_steps must be an int >= 0, "
+                f"got {self.curriculum_env_steps!r}"
+            )
+        for name in ("final_collision_penalty", "final_margin_penalty", "final_margin_slope"):
+            if not math.isfinite(float(getattr(self, name))):
+                raise ValueError(f"TrainConfig.{name} must be finite, got {getattr(self, name)!r}")
         if not isinstance(self.warmup_env_steps, int) or self.warmup_env_steps < 0:
             raise ValueError(
                 f"TrainConfig.warmup_env_steps must be an int >= 0, got {self.warmup_env_steps!r}"

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs import EnvState, MultiRobotEnv
+from envs import EnvParams, EnvState, MultiRobotEnv
 from masac_jax.algos import Algorithm, make_algorithm
 from masac_jax.buffer import BufferState, Transition, buffer_add, buffer_init, buffer_sample
 from masac_jax.config import HParams, TrainConfig
@@ -49,6 +49,8 @@ class Trainer(NamedTuple):
     chunk: Callable[[TrainState, HParams], tuple[TrainState, dict[str, jax.Array]]]
     train: Callable[[jax.Array, HParams], tuple[TrainState, dict[str, jax.Array]]]
     evaluate: Callable[[TrainState], dict[str, jax.Array]]
+    world: Callable[[HParams, jax.Array], EnvParams]
+    """The training world after a number of world-steps (the penalty curriculum applied)."""
 
 
 def make_train(
@@ -92,8 +94,21 @@ def make_train(
             ep_collided=jnp.zeros((e,), bool),
         )
 
+    def world(hp: HParams, env_steps: jax.Array):
+        """The training world at ``env_steps``: the penalty curriculum applied to ``hp.env``."""
+        if not config.curriculum_env_steps:
+            return hp.env
+        frac = jnp.clip(env_steps / config.curriculum_env_steps, 0.0, 1.0)
+        mix = lambda a, b: a + frac * (b - a)
+        e = hp.env
+        return e.replace(
+            collision_penalty=mix(e.collision_penalty, config.final_collision_penalty),
+            margin_penalty=mix(e.margin_penalty, config.final_margin_penalty),
+            margin_slope=mix(e.margin_slope, config.final_margin_slope),
+        )
+
     def env_step(ts: TrainState, hp: HParams, learn: bool):
-        pe = hp.env
+        pe = world(hp, ts.env_steps)
         key, k_act, k_env = jax.random.split(ts.key, 3)
         if learn:
             action = algo.explore(ts.algo, ts.obs, k_act, ts.env_steps)
@@ -204,4 +219,4 @@ def make_train(
         out["score"] = out["success"] - out["collision_episode"]
         return out
 
-    return Trainer(config, algo, init, warmup, chunk, train, evaluate_state)
+    return Trainer(config, algo, init, warmup, chunk, train, evaluate_state, world)

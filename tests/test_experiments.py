@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from policies import random_policy
 
-from envs import EnvParams
+from envs import EnvParams, scenarios
 from experiments import evaluate as ev
 from experiments import evaluation, report
 from experiments.cases import make_case, scene_batch
@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOK = ROOT / "experiments" / "alpha_ablation.ipynb"
 # The quick run below skips a few parts to stay fast (each costs compile time, not new code):
 # ORCA with WORLD_TUNED (the same controller, other settings), the one_sided scene and two of the
-# four back-ends. Its Fig. 6 scene is bilateral (12 robots in the 0.8 m arena), Fig. 7's crossing.
+# four back-ends. Its Fig. 6 scene is bilateral (12 robots, their 1.22 m arena), Fig. 7's crossing.
 METHODS = "masac,orca,maddpg,matd3,maac"
 FIG6 = "bilateral"
 SCENES = "crossing"
@@ -94,6 +94,8 @@ def quick(policy_dir, run_dir, tmp_path_factory):
             FIG6,
             "--scenes",
             SCENES,
+            "--team-sizes",
+            "3",
             "--backends",
             BACKENDS,
             "--solver",
@@ -125,7 +127,7 @@ def test_quick_run_writes_tables_json_and_figures(quick):
         "scenes": ["bilateral-12-60", "crossing-3-60"],
         "fig6": "bilateral-12-60",
         "fig7": ["crossing-3-60"],
-        "table5": ["bilateral-12-50", "random-3-50"],
+        "table5": ["bilateral-12-100", "random-3-50"],
     }
     t3 = data["cases"]["random-3-50"]
     assert t3["episodes"] == ev.QUICK["episodes"] and set(t3["methods"]) == {"masac", "orca"}
@@ -135,17 +137,18 @@ def test_quick_run_writes_tables_json_and_figures(quick):
         assert met["total_time"] >= t3["reference"]["axis_bound_time"] - 1e-6
     ref = t3["reference"]
     assert ref["axis_bound_time"] <= ref["total_time"] <= ref["total_time_uncapped"]
-    # The 12-robot scene lives in its own 0.8 m arena in the scenes and in Table V alike.
-    for name in ("bilateral-12-60", "bilateral-12-50"):
-        assert data["cases"][name]["arena_half_size"] == 0.8
-    assert data["table5"]["cases"]["bilateral-12-50"]["arena_half_size"] == 0.8
+    # The 12-robot scene lives in its own arena in the scenes and in Table V alike.
+    half = scenarios.scenario_arena("bilateral", 12)[1]
+    for name in ("bilateral-12-60", "bilateral-12-100"):
+        assert data["cases"][name]["arena_half_size"] == pytest.approx(half)
+    assert data["table5"]["cases"]["bilateral-12-100"]["arena_half_size"] == pytest.approx(half)
     seeds = data["seeds"]["random-3-50"]
     assert seeds["seeds"] == 2 and len(seeds["per_seed"]) == 2
     assert set(seeds["spread"]["success"]) == {"mean", "std", "min", "max"}
     t5 = data["table5"]["cases"]
     assert list(t5["random-3-50"]["backends"]) == BACKENDS.split(",")
     assert t5["random-3-50"]["backends"]["min_snap_corridor"]["trajectories"] == 3 * 8
-    assert t5["bilateral-12-50"]["backends"]["polyline"]["trajectories"] == 12
+    assert t5["bilateral-12-100"]["backends"]["polyline"]["trajectories"] == 12
 
     md = (out / "tables.md").read_text()
     assert md == report.tables_markdown(data)
@@ -157,8 +160,8 @@ def test_quick_run_writes_tables_json_and_figures(quick):
         "| MAAC | not implemented yet |",
         "| Physical reference: straight line at full acceleration",
         "mean ± std over 2 seed(s)",
-        "**bilateral(12), 1 episode, arena half-size 0.8 m, 60-step episodes**",
-        "**crossing(3), 1 episode, arena half-size 1.0 m, 60-step episodes**",
+        "**bilateral(12), 2 episodes, arena half-size 1.22 m, 60-step episodes**",
+        "**crossing(3), 2 episodes, arena half-size 1.00 m, 60-step episodes**",
         "| Original waypoints (polyline) |",
         "| Ours (minimal snap + safety zone) |",
         "0.40 m/s",
@@ -193,10 +196,13 @@ def test_cases_draw_scenes_in_their_own_arena():
     base = EnvParams(num_robots=1)
     case = make_case("bilateral", base, episode_length=70, episodes=3, jitter=0.02)
     assert case.name == "bilateral-12-70"
-    assert case.params.arena_half_size == 0.8 and case.params.num_robots == 12
+    half = scenarios.scenario_arena("bilateral", 12)[1]
+    assert case.params.arena_half_size == pytest.approx(half) and case.params.num_robots == 12
     s, g = scene_batch(case)
     assert s.shape == g.shape == (3, 12, 2)
-    assert np.abs(s).max() <= 0.8 and np.abs(g).max() <= 0.8
+    assert np.abs(s).max() <= half and np.abs(g).max() <= half
+    big = make_case("random", base, 12)
+    assert (big.params.arena_half_size, big.params.episode_length) == (1.5, 100)
     assert not np.allclose(s[0], s[1])  # jittered per episode
     exact = scene_batch(make_case("bilateral", base, episodes=2))[0]
     np.testing.assert_array_equal(exact[0], exact[1])

@@ -401,3 +401,22 @@ def test_learns_single_robot_navigation():
         ts, m = chunk(ts, hp)
     assert before < 0.3
     assert success(ts) >= 0.9
+
+
+def test_penalty_curriculum_moves_the_weights_linearly_then_holds():
+    cfg = dataclasses.replace(
+        TINY,
+        curriculum_env_steps=100,
+        final_collision_penalty=-5.0,
+        final_margin_penalty=-0.6,
+        final_margin_slope=3.0,
+    )
+    tr = make_train(cfg)
+    hp = cfg.default_hparams()
+    e0 = cfg.env
+    weights = lambda p: (p.collision_penalty, p.margin_penalty, p.margin_slope)
+    np.testing.assert_allclose(weights(tr.world(hp, jnp.int32(0))), weights(e0), rtol=1e-6)
+    mid = [(a + b) / 2 for a, b in zip(weights(e0), (-5.0, -0.6, 3.0), strict=True)]
+    np.testing.assert_allclose(weights(tr.world(hp, jnp.int32(50))), mid, rtol=1e-6)
+    np.testing.assert_allclose(weights(tr.world(hp, jnp.int32(10**6))), (-5.0, -0.6, 3.0))
+    assert make_train(TINY).world(hp, jnp.int32(50)) is hp.env  # no curriculum: the world as is

@@ -248,6 +248,8 @@ def _flag_values(obj, prefix: str = ""):
         elif isinstance(value, float):
             new = 1.5 if not math.isfinite(value) else value + 0.5
             yield [flag, repr(new)], name, new
+        elif isinstance(value, tuple) and value and isinstance(value[0], str):
+            yield [flag, "random12", "crossing"], name, ("random12", "crossing")
         elif isinstance(value, tuple):
             yield [flag, "7", "9"], name, (7, 9)
         elif value is None:
@@ -404,3 +406,31 @@ def test_two_processes_refuse_seeds_they_cannot_split(tmp_path):
         assert code != 0
         assert "--seeds 3 is not a multiple of the 2 devices of the 2 processes" in output
     assert not (tmp_path / "odd" / "metrics.csv").exists()
+
+
+def test_alpha_inits_train_every_seed_at_every_temperature_in_one_run(tmp_path):
+    """``--alpha-inits`` puts alphas x seeds members on the vmapped axis, alpha-major; each
+    member starts from its seed's networks and its own temperature, and resumes as one run."""
+    out = tmp_path / "ablation"
+    res = _cli(out, "--alpha-inits", "0.01", "0.2", seeds=2)
+    meta = json.loads((out / "config.json").read_text())
+    assert meta["num_seeds"] == 4 and meta["seeds"] == 2 and meta["alpha_inits"] == [0.01, 0.2]
+    log_alpha = np.asarray(res.state.algo.log_alpha)  # [4, N]
+    assert log_alpha.shape[0] == 4
+    # members 0 and 2 share seed 0; member 2 started at 20x the temperature
+    start = [load_policy(out, seed=m) for m in range(4)]
+    assert not _identical(start[0].actor_params, start[2].actor_params)  # trained differently
+    assert np.all(log_alpha[2] > log_alpha[0])
+    with pytest.raises(ValueError, match=r"alpha_inits \(config.json: \[0.01, 0.2\]"):
+        train_cli.parse(["--resume", "--out", str(out), "--alpha-inits", "0.05"])
+    with pytest.raises(ValueError, match="--alpha-inits must be positive"):
+        train_cli.parse(["--out", str(out), "--alpha-inits", "0.0"])
+
+
+def test_algo_picks_the_learner_and_its_defaults():
+    _, cfg = train_cli.parse(["--algo", "maac", "--out", "x"])
+    assert cfg.algorithm == "maac" and cfg.critic == "attention"
+    _, cfg = train_cli.parse(["--algo", "matd3", "--out", "x"])
+    assert cfg.algorithm == "matd3" and cfg.critic == "knn"
+    with pytest.raises(ValueError, match=r"unknown algorithm 'qmix'; valid: \['maac', 'maddpg'"):
+        train_cli.parse(["--algo", "qmix", "--out", "x"])

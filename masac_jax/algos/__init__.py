@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 from masac_jax.algos.common import Algorithm
@@ -10,7 +11,7 @@ from masac_jax.algos.maac import make_maac
 from masac_jax.algos.masac import make_masac
 from masac_jax.config import ALGORITHM_NAMES, TrainConfig
 
-__all__ = ["ALGORITHMS", "Algorithm", "make_algorithm"]
+__all__ = ["ALGORITHMS", "LEARNER_DEFAULTS", "Algorithm", "learner_config", "make_algorithm"]
 
 ALGORITHMS: dict[str, Callable[[TrainConfig], Algorithm]] = {
     "masac": make_masac,
@@ -19,6 +20,20 @@ ALGORITHMS: dict[str, Callable[[TrainConfig], Algorithm]] = {
     "maac": make_maac,
 }
 assert tuple(ALGORITHMS) == ALGORITHM_NAMES
+
+
+LEARNER_DEFAULTS: dict[str, dict[str, object]] = {
+    "maac": {"critic": "attention"},
+}
+"""TrainConfig fields a learner needs that the presets do not set (MAAC's attention critic)."""
+
+
+def learner_config(config: TrainConfig, name: str) -> TrainConfig:
+    """``config`` for learner ``name`` with its ``LEARNER_DEFAULTS``; an unknown name lists the
+    valid ones."""
+    if name not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm {name!r}; valid: {sorted(ALGORITHMS)}")
+    return dataclasses.replace(config, algorithm=name, **LEARNER_DEFAULTS.get(name, {}))
 
 
 def make_algorithm(config: TrainConfig) -> Algorithm:
