@@ -313,7 +313,7 @@ def test_notebook_is_paired_with_its_percent_script():
         (c.cell_type, c.source) for c in py.cells
     ]
     params = [c for c in nb.cells if "parameters" in c.metadata.get("tags", [])]
-    assert len(params) == 1 and "alphas = [0.01, 0.05, 0.1, 0.2]" in params[0].source
+    assert len(params) == 1 and 'run_dir = os.environ.get("MASAC_ABLATION_RUN"' in params[0].source
 
 
 def test_notebook_runs_top_to_bottom_with_a_tiny_budget(tmp_path, monkeypatch):
@@ -330,14 +330,14 @@ def test_notebook_runs_top_to_bottom_with_a_tiny_budget(tmp_path, monkeypatch):
     text = "".join(
         o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
     )
-    assert "4 initial alphas x 2 seeds = 8 runs in one program" in text
-    for alpha in ("0.01", "0.05", "0.1", "0.2"):
+    assert "2 initial alphas x 2 seeds in one program" in text
+    for alpha in ("0.01", "0.2"):
         assert f"\n| {alpha} | " in text
     from PIL import Image
 
-    with Image.open(tmp_path / "alpha_ablation.png") as im:
+    with Image.open(tmp_path / "run" / "alpha_ablation.png") as im:
         im.load()
-    summary = json.loads((tmp_path / "alpha_ablation.json").read_text())
-    assert summary["budget"] == "tiny"
-    assert np.asarray(summary["final_success"]).shape == (4, 2)
-    assert np.asarray(summary["alpha_curve_mean_over_seeds"]).shape[0] == 4
+    summary = json.loads((tmp_path / "run" / "alpha_ablation.json").read_text())
+    assert summary["budget"] == "tiny" and summary["alphas"] == [0.01, 0.2]
+    assert np.asarray(summary["final_validation_success"]).shape == (2, 2)
+    assert np.asarray(summary["final_alpha"]).shape == (2, 2)
