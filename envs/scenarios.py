@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs._ops import only_where, sq_length
+
 __all__ = [
     "SCENARIOS",
     "bilateral",
@@ -30,26 +32,100 @@ __all__ = [
     "scenario_arena",
 ]
 
+SEPARATION_SLACK = 1e-5
+"""Relative margin by which ``random`` keeps points farther apart than asked, so that the
+separation also holds when the float32 positions are measured in float64."""
+
+FIRST_ROUNDS = 4
+"""Rounds of ``random``'s parallel rejection whose candidates come from one draw up front (one
+draw is much cheaper than several); each later round draws its own, and runs only while some
+point is still too close."""
+
+
+def _too_close(pts: jax.Array, active: jax.Array, min_sep: jax.Array) -> jax.Array:
+    """``[..., N]`` bool: active point i of ``pts [..., N, 2]`` is closer than ``min_sep`` to an
+    active point of lower index."""
+    n = pts.shape[-2]
+    d2 = sq_length(pts[..., :, None, :] - pts[..., None, :, :])
+    lower = np.tril(np.ones((n, n), bool), -1)
+    close = (d2 < (min_sep * (1 + SEPARATION_SLACK)) ** 2) & lower & active[None, :]
+    return close.any(axis=-1) & active
+
+
+def _grid_fallback(
+    key: jax.Array, active: jax.Array, half: jax.Array, min_sep: jax.Array
+) -> jax.Array:
+    """``[N, 2]`` points on distinct cells of a square grid of cells at least ``min_sep`` wide:
+    the active ones are pairwise separated whenever the grid has a cell for each (the capacity
+    ``validate_params`` enforces guarantees it). The cells are consecutive (row-major, from a
+    random first cell), assigned to the robots in random order, each point jittered within its
+    cell's slack."""
+    num = active.shape[0]
+    k_off, k_perm, k_jit = jax.random.split(key, 3)
+    sep = min_sep * (1 + 2 * SEPARATION_SLACK)
+    m = jnp.maximum(jnp.floor(2 * half / sep), 1.0).astype(jnp.int32)  # cells per side
+    cell = 2 * half / m
+    order = jnp.argsort(jnp.where(active, jax.random.uniform(k_perm, (num,)), 2.0))
+    rank = jnp.zeros((num,), jnp.int32).at[order].set(jnp.arange(num, dtype=jnp.int32))
+    idx = (jax.random.randint(k_off, (), 0, m * m) + rank) % (m * m)
+    centre = -half + cell * (jnp.stack([idx % m, idx // m], axis=-1) + 0.5)
+    slack = jnp.maximum(cell - sep, 0.0) / 2
+    return centre + jax.random.uniform(k_jit, (num, 2), minval=-1.0, maxval=1.0) * slack
+
 
 def _place_apart(
-    key: jax.Array, num: int, half: float, min_sep: float, max_tries: int
+    key: jax.Array,
+    sets: int,
+    active: jax.Array,
+    half: jax.Array,
+    min_sep: jax.Array,
+    max_tries: int,
 ) -> jax.Array:
-    """Places ``num`` points uniformly in ``[-half, half]^2``, pairwise at least ``min_sep`` apart.
+    """``[sets, N, 2]``: independent sets of points uniform in ``[-half, half]^2``, the
+    ``active`` ones of each set pairwise at least ``min_sep`` apart (inactive ones are drawn but
+    unconstrained).
 
-    Sequential rejection sampling with ``max_tries`` candidates per point drawn in one call
-    (static shapes, no while-loop); the first candidate that clears every placed point is taken.
-    If none does (only possible in very crowded arenas), the one farthest from them is taken.
+    Parallel rejection: every point is drawn at once; each round then redraws, uniformly and all
+    together, every active point closer than ``min_sep`` to an active point of lower index. So
+    point 0 is uniform and each later one uniform over the area clear of the points before it, as
+    in sequential placement. The first ``FIRST_ROUNDS`` rounds' candidates come from one draw;
+    later rounds run in a ``lax.while_loop`` only while some point is too close. If ``max_tries``
+    draws per point leave a conflict (not seen at the densities ``validate_params`` accepts), that
+    set is placed by ``_grid_fallback`` instead, which separates it whenever the grid holds it.
     """
-    cand = jax.random.uniform(key, (num, max_tries, 2), minval=-half, maxval=half)
-    placed = [cand[0, 0]]
-    for i in range(1, num):
-        prev = jnp.stack(placed)  # [i, 2]
-        d = jnp.linalg.norm(cand[i][:, None, :] - prev[None], axis=-1)  # [tries, i]
-        dmin = d.min(axis=1)
-        ok = dmin >= min_sep
-        idx = jnp.where(ok.any(), jnp.argmax(ok), jnp.argmax(dmin))
-        placed.append(cand[i, idx])
-    return jnp.stack(placed)
+    num = active.shape[0]
+    k_first, k_rounds, k_grid = jax.random.split(key, 3)
+
+    def draw(k: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+        # one flat draw (much faster than a many-axis one under vmap on CPU), then reshaped
+        size = math.prod(shape) * num * 2
+        u = jax.random.uniform(k, (size,), minval=-half, maxval=half)
+        return u.reshape(shape + (num, 2))
+
+    first = min(FIRST_ROUNDS, max_tries)
+    cand = draw(k_first, (first, sets))
+    pts = cand[0]
+    bad = _too_close(pts, active, min_sep)  # [sets, N]
+    for r in range(1, first):
+        pts = jnp.where(bad[..., None], cand[r], pts)
+        bad = _too_close(pts, active, min_sep)
+
+    def redraw(carry):
+        i, pts, bad = carry
+        pts = jnp.where(bad[..., None], draw(jax.random.fold_in(k_rounds, i), (sets,)), pts)
+        return i + 1, pts, _too_close(pts, active, min_sep)
+
+    _, pts, bad = jax.lax.while_loop(
+        lambda carry: carry[2].any() & (carry[0] < max_tries),
+        redraw,
+        (jnp.int32(first), pts, bad),
+    )
+    failed = bad.any(axis=-1)  # [sets]
+    grid_sets = jax.vmap(_grid_fallback, (0, None, None, None))
+    grid = only_where(
+        failed.any(), lambda k: grid_sets(jax.random.split(k, sets), active, half, min_sep), k_grid
+    )
+    return jnp.where(failed[:, None, None], grid, pts)
 
 
 def random(
@@ -58,16 +134,35 @@ def random(
     arena_half_size: float = 1.0,
     min_separation: float = 0.3,
     max_tries: int | None = None,
+    *,
+    active: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Starts and goals uniform in the arena; starts pairwise >= ``min_separation``, goals too.
 
-    ``max_tries`` candidates per robot (default ``16 + 4 * num_robots``).
+    Placed by parallel rejection (``_place_apart``): at most ``max_tries`` draws per robot
+    (default ``64 + 8 * num_robots``), then a grid placement that still separates them. Reliable
+    at every density ``EnvParams`` validation accepts (``placement_capacity``); a team that does
+    not fit the arena at all gets some pairs closer. ``active`` (``[num_robots]`` bool, default
+    all): only these robots are separated, the others are drawn but unconstrained (padded slots).
+    ``arena_half_size`` and ``min_separation`` may be traced; ``num_robots`` and ``max_tries`` are
+    static.
     """
+    if not isinstance(num_robots, int | np.integer) or num_robots < 1:
+        raise ValueError(f"random: num_robots must be an int >= 1, got {num_robots!r}")
     if max_tries is None:
-        max_tries = 16 + 4 * num_robots
-    ks, kg = jax.random.split(key)
-    starts = _place_apart(ks, num_robots, arena_half_size, min_separation, max_tries)
-    goals = _place_apart(kg, num_robots, arena_half_size, min_separation, max_tries)
+        max_tries = 64 + 8 * num_robots
+    if not isinstance(max_tries, int | np.integer) or max_tries < 1:
+        raise ValueError(f"random: max_tries must be an int >= 1, got {max_tries!r}")
+    if active is None:
+        active = jnp.ones((num_robots,), bool)
+    active = jnp.asarray(active, bool)
+    if active.shape != (num_robots,):
+        raise ValueError(
+            f"random: active must have shape [num_robots={num_robots}], got {list(active.shape)}"
+        )
+    half = jnp.asarray(arena_half_size, jnp.float32)
+    sep = jnp.asarray(min_separation, jnp.float32)
+    starts, goals = _place_apart(key, 2, active, half, sep, int(max_tries))
     return starts, goals
 
 

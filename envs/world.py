@@ -19,6 +19,7 @@ import numpy as np
 from flax import struct
 
 from envs import scenarios as _scen
+from envs._ops import only_where, sq_length
 
 __all__ = [
     "OBS_MODES",
@@ -299,7 +300,7 @@ def pairwise_distance(pos: jax.Array, active: jax.Array) -> jax.Array:
     slot."""
     n = pos.shape[0]
     diff = pos[:, None, :] - pos[None, :, :]
-    d = jnp.sqrt(jnp.sum(diff**2, axis=-1) + jnp.eye(n))  # +eye keeps sqrt'(0) finite
+    d = jnp.sqrt(sq_length(diff) + jnp.eye(n))  # +eye keeps sqrt'(0) finite
     both = active[:, None] & active[None, :] & ~jnp.eye(n, dtype=bool)
     return jnp.where(both, d, jnp.inf)
 
@@ -332,16 +333,18 @@ class MultiRobotEnv:
         """A ``random`` scene of the training distribution: ``starts, goals [N, 2]``, the active
         mask ``[N]`` (the first ``n`` slots, ``n`` uniform in ``team_range``) and the arena ``h``.
         """
-        k_n, k_d, k_s = jax.random.split(key, 3)
+        k_team, k_scene = jax.random.split(key)
         lo, hi = params.team_range
         n_slots = params.num_robots
-        n = jax.random.randint(k_n, (), lo, hi + 1) if lo < hi else jnp.int32(hi)
-        density = jax.random.uniform(k_d, (), minval=params.density_min, maxval=params.density_max)
+        u = jax.random.uniform(k_team, (2,))
+        n = lo + jnp.minimum(jnp.floor(u[0] * (hi - lo + 1)).astype(jnp.int32), hi - lo)
+        density = params.density_min + u[1] * (params.density_max - params.density_min)
         h_density = jnp.sqrt(n.astype(jnp.float32) / jnp.maximum(density, 1e-6)) / 2
         h = jnp.where(params.density_max > 0, h_density, params.arena_half_size)
         h = h.astype(jnp.float32)
-        starts, goals = _scen.random(k_s, n_slots, h, params.safe_distance)
-        return starts, goals, jnp.arange(n_slots) < n, h
+        active = jnp.arange(n_slots) < n
+        starts, goals = _scen.random(k_scene, n_slots, h, params.safe_distance, active=active)
+        return starts, goals, active, h
 
     def reset(self, key: jax.Array, params: EnvParams) -> tuple[jax.Array, EnvState]:
         """A new scene of the training distribution (``sample_scene``), zero velocities."""
@@ -405,7 +408,7 @@ class MultiRobotEnv:
         action = jnp.where(invalid[:, None] | ~state.active[:, None], 0.0, action)
         accel = jnp.clip(action, -1.0, 1.0) * params.max_accel
         vel = (1.0 - params.damping) * state.vel + accel * params.dt
-        speed = jnp.linalg.norm(vel, axis=-1, keepdims=True)
+        speed = jnp.sqrt(sq_length(vel))[:, None]
         vel = vel * jnp.minimum(1.0, params.max_speed / jnp.maximum(speed, 1e-12))
         pos = state.pos + vel * params.dt
         h = state.arena
@@ -414,23 +417,33 @@ class MultiRobotEnv:
         vel = jnp.where(hit_wall, 0.0, vel)
         new = state.replace(pos=pos, vel=vel, time=state.time + 1)
 
-        reward, info = self._reward(state, new, params)
+        dist = pairwise_distance(new.pos, new.active)  # [N, N], shared by reward and obs
+        reward, info = self._reward(state, new, params, dist)
         info["invalid_action"] = invalid
         all_reached = (info["reached"] | ~state.active).all()
         terminated = all_reached if params.terminate_on_success else jnp.zeros((), bool)
         truncated = (new.time >= params.episode_length) & ~terminated
-        return self.get_obs(new, params), new, reward, terminated, truncated, info
+        return self._observe(new, params, dist), new, reward, terminated, truncated, info
 
     def step(
         self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams
     ) -> tuple[jax.Array, EnvState, jax.Array, jax.Array, jax.Array, dict[str, jax.Array]]:
-        """``step_env`` then, where the episode ended, a fresh ``reset`` (gymnax auto-reset)."""
-        k_step, k_reset = jax.random.split(key)
+        """``step_env`` then, where the episode ended, a fresh ``reset`` (gymnax auto-reset).
+
+        The fresh scene is ``reset(k_reset, params)`` with ``k_reset = jax.random.split(key)[1]``,
+        computed only when the episode has ended (``envs._ops.only_where``): under ``jax.vmap``
+        it is drawn, for the whole batch, on the steps where some world finished and skipped on
+        the others, so this per-world auto-reset costs about as much as ``step_batch``'s gated
+        one. (The key is split inside the gate too: ``step_env`` ignores its key, so unfinished
+        steps do no key hashing at all.)
+        """
+        k_step = jax.random.split(key)[0]
         obs, new, reward, terminated, truncated, info = self.step_env(k_step, state, action, params)
-        obs_re, state_re = self.reset(k_reset, params)
         done = terminated | truncated
         info["final_obs"] = obs
         info["final_state"] = new
+        fresh = lambda key: self.reset(jax.random.split(key)[1], params)
+        obs_re, state_re = only_where(done, fresh, key)
         state_out = jax.tree.map(lambda a, b: jnp.where(done, a, b), state_re, new)
         obs_out = jnp.where(done, obs_re, obs)
         return obs_out, state_out, reward, terminated, truncated, info
@@ -469,15 +482,14 @@ class MultiRobotEnv:
         return obs, new, reward, terminated, truncated, info
 
     def _reward(
-        self, old: EnvState, new: EnvState, params: EnvParams
+        self, old: EnvState, new: EnvState, params: EnvParams, dist: jax.Array
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
-        """Eq. (13) per robot on the new state, cases in the paper's order (collision first when
-        ``goal_first`` is False); zero for inactive slots."""
-        d_goal = jnp.linalg.norm(new.pos - new.goal, axis=-1)
-        d_goal_old = jnp.linalg.norm(old.pos - old.goal, axis=-1)
+        """Eq. (13) per robot on the new state (``dist``: its ``pairwise_distance``), cases in the
+        paper's order (collision first when ``goal_first`` is False); zero for inactive slots."""
+        d_goal = jnp.sqrt(sq_length(new.pos - new.goal))
+        d_goal_old = jnp.sqrt(sq_length(old.pos - old.goal))
         act = new.active
         reached = (d_goal < params.goal_radius) & act
-        dist = pairwise_distance(new.pos, act)  # [N, N]
         margin = dist.min(axis=1) - params.safe_distance  # [N], +inf without active neighbours
         collide = (margin < 0) & act
         near = (margin >= 0) & (margin < params.r_th)
@@ -517,6 +529,10 @@ class MultiRobotEnv:
         code, own velocity, own absolute position, goal offset, the k neighbour slots,
         ``safe_distance`` (see ``obs_layout``).
         """
+        return self._observe(state, params, pairwise_distance(state.pos, state.active))
+
+    def _observe(self, state: EnvState, params: EnvParams, dist: jax.Array) -> jax.Array:
+        """``get_obs`` given the state's ``pairwise_distance`` ``dist [N, N]``."""
         n, k = params.num_robots, params.num_neighbors
         act = state.active
         parts = []
@@ -527,7 +543,7 @@ class MultiRobotEnv:
         if params.obs_mode == "paper":
             parts += [state.pos, goal_rel]
         else:
-            g = jnp.linalg.norm(goal_rel, axis=-1, keepdims=True)
+            g = jnp.sqrt(sq_length(goal_rel))[:, None]
             parts.append(goal_rel * jnp.minimum(1.0, params.goal_obs_clip / jnp.maximum(g, 1e-9)))
             h = state.arena
             walls = jnp.stack(
@@ -541,19 +557,19 @@ class MultiRobotEnv:
             )
             parts.append(jnp.minimum(walls, params.sensing_radius))
         if k:
-            parts.append(self._neighbor_slots(state, params).reshape(n, -1))
+            parts.append(self._neighbor_slots(state, params, dist).reshape(n, -1))
         parts.append(jnp.full((n, 1), params.safe_distance, jnp.float32))
         obs = jnp.concatenate([p.astype(jnp.float32) for p in parts], axis=-1)
         return jnp.where(act[:, None], obs, 0.0)
 
-    def _neighbor_slots(self, state: EnvState, params: EnvParams) -> jax.Array:
-        """``[N, k, width]``: the k nearest visible others of every slot, nearest first."""
+    def _neighbor_slots(self, state: EnvState, params: EnvParams, dist: jax.Array) -> jax.Array:
+        """``[N, k, width]``: the k nearest visible others of every slot, nearest first, from the
+        state's ``pairwise_distance`` ``dist``."""
         n, k = params.num_robots, params.num_neighbors
         width = _slot_width(params)
         kk = min(k, n - 1)
         if kk <= 0:
             return jnp.zeros((n, k, width), jnp.float32)
-        dist = pairwise_distance(state.pos, state.active)  # [N, N]
         neg, nbr = jax.lax.top_k(-dist, kk)  # [N, kk] nearest first
         visible = (-neg <= params.sensing_radius)[..., None]  # inf (inactive) is never visible
         fields = [state.pos[nbr] - state.pos[:, None, :]]
