@@ -197,8 +197,16 @@ is "a smaller scenario scale to increase the difficulty")."""
 LANE_SPACING = 0.4
 """Metres between the rows of ``one_sided`` and ``bilateral`` (and between ``one_sided``'s
 columns); above ``safe_distance`` with room for jitter."""
+CIRCLE_SPACING = 0.45
+"""Metres between neighbours of a large ``circle_swap`` (straight line); 0.8 m radius circles of
+up to 11 robots are at least this sparse."""
 WALL_MARGIN = 0.2
 """Metres kept between a fixed scene's outermost robots and the walls."""
+JITTER_TOLERANCE = 0.05
+"""Largest ``jitter`` (metres, per axis) under which every fixed scene keeps its robots pairwise
+at least 0.3 m (the default ``safe_distance``) apart and inside its arena: grid neighbours stand
+``LANE_SPACING`` apart along an axis (0.4 - 2 * 0.05 = 0.3), circle neighbours ``CIRCLE_SPACING``
+apart in any direction (0.45 - 2 * sqrt(2) * 0.05 > 0.3)."""
 
 
 def density_arena(num_robots: int, density: float, minimum: float = 1.0) -> float:
@@ -222,9 +230,10 @@ def _max_rows(half: float) -> int:
 def one_sided(
     key: jax.Array | None = None, num_robots: int = 6, jitter: float = 0.0
 ) -> tuple[jax.Array, jax.Array]:
-    """All robots start in columns on the left and cross to the right side, goals in reversed
-    vertical order, so every pair of paths crosses (the paper's "all robots interact fully from
-    the same side to the other side").
+    """All robots start in columns on the left and cross to the right side, to the start grid
+    mirrored in reverse order, so most pairs of straight paths cross (every pair up to 4 robots,
+    12 of the 15 pairs for 6: the paper's "all robots interact fully from the same side to the
+    other side").
 
     The arena grows with the team at ``ONE_SIDED_DENSITY`` (``scenario_arena``): half-size
     ``max(1, sqrt(n / 1.5) / 2)``, i.e. 1.0 m up to 6 robots, 1.41 m for 12, 2.0 m for 24. Rows
@@ -278,8 +287,8 @@ def circle_swap(
 ) -> tuple[jax.Array, jax.Array]:
     """Robots evenly spaced on a circle swap to the antipodal point (symmetric at 0 jitter).
 
-    Default radius: 0.8 m, or larger for big teams so that neighbours stand ``LANE_SPACING``
-    apart on the circle (the arena grows with it, ``scenario_arena``).
+    Default radius: 0.8 m, or larger for big teams (12 and more) so that neighbours stand
+    ``CIRCLE_SPACING`` apart (the arena grows with it, ``scenario_arena``).
     """
     r = _circle_radius(num_robots) if radius is None else radius
     ang = 2 * jnp.pi * jnp.arange(num_robots) / num_robots
@@ -289,7 +298,9 @@ def circle_swap(
 
 
 def _circle_radius(num_robots: int) -> float:
-    return max(0.8, num_robots * LANE_SPACING / (2 * math.pi))
+    if num_robots < 2:
+        return 0.8
+    return max(0.8, CIRCLE_SPACING / (2 * math.sin(math.pi / num_robots)))
 
 
 SCENARIOS: dict[str, Callable[..., tuple[jax.Array, jax.Array]]] = {

@@ -259,7 +259,13 @@ def validate_params(params: EnvParams) -> None:
 
 def validate_scene(starts: Any, goals: Any, params: EnvParams, arena: float | None = None) -> None:
     """Checks concrete starts/goals ``[n, 2]`` (n <= num_robots): finiteness, inside the arena
-    (``arena`` or ``params.arena_half_size``), pairwise separation."""
+    (``arena`` or ``params.arena_half_size``, itself positive and finite), pairwise separation
+    (``safe_distance``). A check whose arena or distance is traced is skipped."""
+    h = params.arena_half_size if arena is None else arena
+    if arena is not None and _concrete(arena):
+        a = np.asarray(arena, np.float64)
+        if a.shape != () or not (np.isfinite(a) and a > 0):
+            raise ValueError(f"arena must be a positive finite half-size, got {arena!r}")
     if not _concrete(starts) or not _concrete(goals):
         return
     n_slots = params.num_robots
@@ -274,21 +280,22 @@ def validate_scene(starts: Any, goals: Any, params: EnvParams, arena: float | No
         raise ValueError(
             f"goals must have the shape of starts {list(s.shape)}, got {list(g.shape)}"
         )
-    h = float(params.arena_half_size if arena is None else arena)
+    h = float(h) if _concrete(h) else None
+    sep = float(params.safe_distance) if _concrete(params.safe_distance) else None
     n = s.shape[0]
     for name, a in (("starts", s), ("goals", g)):
         bad = ~np.isfinite(a).all(axis=1)
         if bad.any():
             raise ValueError(f"{name}[{int(np.argmax(bad))}] is not finite: {a[np.argmax(bad)]}")
-        out = (np.abs(a) > h + 1e-9).any(axis=1)
+        out = (np.abs(a) > h + 1e-9).any(axis=1) if h is not None else np.zeros(n, bool)
         if out.any():
             i = int(np.argmax(out))
             raise ValueError(f"{name}[{i}] = {a[i].tolist()} is outside the arena [-{h}, {h}]^2")
-        if n > 1:
+        if n > 1 and sep is not None:
             d = np.linalg.norm(a[:, None] - a[None], axis=-1)
             d[np.eye(n, dtype=bool)] = np.inf
             i, j = np.unravel_index(np.argmin(d), d.shape)
-            if d[i, j] < float(params.safe_distance):
+            if d[i, j] < sep:
                 raise ValueError(
                     f"{name}[{i}] and {name}[{j}] are {d[i, j]:.3f} apart, closer than "
                     f"safe_distance={params.safe_distance}"
@@ -363,7 +370,7 @@ class MultiRobotEnv:
         the first ``n`` slots (the rest inactive), in the arena ``arena`` (default
         ``params.arena_half_size``). Validated when concrete."""
         validate_params(params)
-        validate_scene(starts, goals, params, None if not _concrete(arena) else arena)
+        validate_scene(starts, goals, params, arena)
         starts = jnp.asarray(starts, jnp.float32)
         goals = jnp.asarray(goals, jnp.float32)
         n, pad = starts.shape[0], params.num_robots - starts.shape[0]
@@ -513,7 +520,7 @@ class MultiRobotEnv:
             "collisions": collide,  # [N] closer than safe_distance to some active robot now
             "collision_pairs": pair_collide.sum().astype(jnp.int32),  # [] pairs in collision
             "min_distance": dist.min(),  # [] smallest pairwise distance (inf below two robots)
-            "goal_distance": d_goal,  # [N]
+            "goal_distance": jnp.where(act, d_goal, 0.0),  # [N] (0 for inactive slots)
         }
         return reward.astype(jnp.float32), info
 
