@@ -1,22 +1,32 @@
-"""Env-steps/s of the multi-robot world: JAX (jit + vmap + ``lax.scan``) against a NumPy loop.
+"""Env-steps/s of the multi-robot world against JaxMARL's MPE simple_spread and NumPy baselines.
 
 One env-step is one world advancing one step, so ``B`` parallel worlds scanned for ``S`` steps are
-``B * S`` env-steps. Every figure uses 3-robot worlds (``EnvParams()``), uniform random actions in
-[-1, 1]^2 and auto-reset, and measures two ways of batching the JAX world:
+``B * S`` env-steps. Every figure uses 3-robot worlds (``EnvParams()``: the 2 m arena, 50-step
+episodes, the relative observation with k = 4 neighbours), uniform random actions drawn before the
+timed program (so that drawing them is not timed, for any contestant) and auto-reset:
 
-* ``vmap(env.step)``: gymnax's per-world auto-reset; every world draws a fresh scene every step and
-  keeps it only where its episode ended;
-* ``env.step_batch``: the transition is vmapped and one batched reset runs under ``lax.cond`` only
-  on steps where some world finished.
+* ``vmap(env.step)``: the gymnax convention, per-world auto-reset, one key per world and step;
+* ``env.step_batch``: the transition is vmapped and one batched reset runs only on steps where
+  some world finished;
+* JaxMARL's ``MPE_simple_spread_v3`` (3 agents, 3 landmarks, continuous actions), ``vmap`` of its
+  own auto-resetting ``step``, one key per world and step: the same harness, in the same process;
+* a NumPy loop (one Python step per world and step) and a vectorized NumPy world (all worlds as
+  arrays), both the same world as ``envs`` in float64 (``NumpyWorlds``; the test suite checks it
+  step by step against ``envs``).
 
-Compile time is measured separately (ahead-of-time ``lower().compile()``) and excluded from the
-rates; each rate is the best of a few repetitions, each ending with ``block_until_ready``. The
-NumPy baseline is the same world (double integrator, per-axis action clipping, speed cap, wall
-clipping, Eq. (13) reward, Eq. (11) observation with k nearest neighbours, time-limit auto-reset
-with rejection-sampled scenes) written as a plain Python/NumPy loop over one world.
+All worlds start together, so with the time limit they also finish together (once every 50
+steps), as in the trainer. ``--staggered`` adds rows where world ``b`` starts at time
+``b % episode_length``, so that some world finishes on every step: the worst case of a per-world
+auto-reset (JaxMARL resets every step either way).
 
-    python -m experiments.bench_env            # 1, 64, 1024, 4096 worlds (about 1-2 minutes)
-    python -m experiments.bench_env --quick    # 1 and 1024 worlds, fewer repetitions
+Compile time is excluded (ahead-of-time ``lower().compile()``). The contestants are timed in turn,
+repetition by repetition, each repetition lasting at least ``--min-time`` seconds, and the best
+repetition is kept, so a load that changes over time hits them alike.
+
+    python -m experiments.bench_env             # 1, 64, 1024, 4096 worlds
+    python -m experiments.bench_env --quick     # 1 and 1024 worlds, fewer repetitions
+
+JaxMARL is the benchmark-only extra ``pip install -e '.[bench]'``; without it its column is empty.
 """
 
 from __future__ import annotations
@@ -27,202 +37,289 @@ import math
 import os
 import platform
 import time
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs import EnvParams, MultiRobotEnv
+from envs import EnvParams, MultiRobotEnv, obs_dim
 
-__all__ = ["NumpyWorld", "bench_jax", "bench_numpy", "main"]
+__all__ = ["NumpyWorlds", "bench_jax", "bench_jaxmarl", "bench_numpy", "main"]
 
 
 # ---------------------------------------------------------------------------- NumPy baseline
-class NumpyWorld:
-    """One world of ``envs.MultiRobotEnv`` in plain NumPy (float64), with time-limit auto-reset.
+class NumpyWorlds:
+    """``num_envs`` worlds of ``envs.MultiRobotEnv`` as float64 NumPy arrays, with time-limit
+    auto-reset; every team fills its slots (no team-size or density range).
 
-    Attributes ``pos``, ``vel``, ``goal`` (``[N, 2]``) and ``t`` may be set directly, e.g. to
-    compare one transition with the JAX world.
+    Attributes ``pos``, ``vel``, ``goal`` (``[B, N, 2]``) and ``t`` (``[B]``) may be set directly,
+    e.g. to compare a transition with the JAX world. Scenes are placed as ``scenarios.random``
+    places them (parallel rejection against lower-index points), redrawing until separated.
     """
 
-    def __init__(self, params: EnvParams, seed: int = 0):
+    def __init__(self, params: EnvParams, num_envs: int = 1, seed: int = 0):
+        if params.min_team_size not in (0, params.num_robots) or params.density_max > 0:
+            raise ValueError("NumpyWorlds: full teams in a fixed arena only")
         self.p = params
+        self.b, self.n, self.k = num_envs, params.num_robots, params.num_neighbors
+        self.h = float(params.arena_half_size)
         self.rng = np.random.default_rng(seed)
-        self.n = params.num_robots
-        self.k = params.num_neighbors
-        self.tries = 4 + 2 * self.n
-        self.reset()
+        self.pos = np.zeros((self.b, self.n, 2))
+        self.goal = np.zeros((self.b, self.n, 2))
+        self.vel = np.zeros((self.b, self.n, 2))
+        self.t = np.zeros(self.b, np.int64)
+        self.reset(np.ones(self.b, bool))
 
-    def _place(self) -> np.ndarray:
-        h, sep = self.p.arena_half_size, self.p.safe_distance
-        pts = np.empty((self.n, 2))
-        cand = self.rng.uniform(-h, h, (self.n, self.tries, 2))
-        pts[0] = cand[0, 0]
-        for i in range(1, self.n):
-            dmin = np.sqrt(((cand[i][:, None, :] - pts[None, :i]) ** 2).sum(-1)).min(axis=1)
-            ok = dmin >= sep
-            pts[i] = cand[i, np.argmax(ok) if ok.any() else np.argmax(dmin)]
-        return pts
+    def _place(self, num: int) -> np.ndarray:
+        h, sep = self.h, float(self.p.safe_distance)
+        lower = np.tril(np.ones((self.n, self.n), bool), -1)
+        pts = self.rng.uniform(-h, h, (num, self.n, 2))
+        while True:
+            d2 = ((pts[:, :, None] - pts[:, None]) ** 2).sum(-1)
+            bad = ((d2 < sep * sep) & lower).any(-1)
+            if not bad.any():
+                return pts
+            pts = np.where(bad[..., None], self.rng.uniform(-h, h, pts.shape), pts)
 
-    def reset(self) -> np.ndarray:
-        self.pos = self._place()
-        self.goal = self._place()
-        self.vel = np.zeros((self.n, 2))
-        self.t = 0
-        return self.obs()
+    def reset(self, where: np.ndarray) -> None:
+        """Fresh scenes at rest in the worlds where ``where [B]`` holds."""
+        m = int(where.sum())
+        if m:
+            self.pos[where] = self._place(m)
+            self.goal[where] = self._place(m)
+            self.vel[where] = 0.0
+            self.t[where] = 0
 
     def _dist(self) -> np.ndarray:
-        diff = self.pos[:, None, :] - self.pos[None, :, :]
-        d = np.sqrt((diff**2).sum(-1))
-        np.fill_diagonal(d, np.inf)
+        d = np.sqrt(((self.pos[:, :, None] - self.pos[:, None]) ** 2).sum(-1))
+        d[:, np.arange(self.n), np.arange(self.n)] = np.inf
         return d
 
     def obs(self) -> np.ndarray:
+        """``[B, N, obs_dim]`` in ``envs.obs_layout(params)``'s columns."""
         p, n, k = self.p, self.n, self.k
         cols = []
         if p.index_slots:
-            cols.append(np.eye(p.index_slots)[np.arange(n) % p.index_slots])
-        cols += [self.vel, self.pos, self.goal - self.pos]
+            code = np.eye(p.index_slots)[np.arange(n) % p.index_slots]
+            cols.append(np.broadcast_to(code, (self.b, n, p.index_slots)))
+        goal_rel = self.goal - self.pos
+        cols.append(self.vel)
+        if p.obs_mode == "paper":
+            cols += [self.pos, goal_rel]
+        else:
+            g = np.sqrt((goal_rel**2).sum(-1, keepdims=True))
+            cols.append(goal_rel * np.minimum(1.0, p.goal_obs_clip / np.maximum(g, 1e-9)))
+            walls = np.concatenate([self.h - self.pos, self.h + self.pos], axis=-1)
+            cols.append(np.minimum(walls[..., [0, 2, 1, 3]], p.sensing_radius))
         if k:
             width = 5 if p.observe_neighbor_velocity else 3
-            slots = np.zeros((n, k, width))
+            slots = np.zeros((self.b, n, k, width))
             kk = min(k, n - 1)
-            if kk:
+            if kk > 0:
                 d = self._dist()
-                nbr = np.argsort(d, axis=1, kind="stable")[:, :kk]
-                dn = np.take_along_axis(d, nbr, axis=1)
-                vis = dn <= p.sensing_radius
-                slots[:, :kk, 0:2] = self.pos[nbr] - self.pos[:, None, :]
+                nbr = np.argsort(d, axis=-1, kind="stable")[..., :kk]  # [B, N, kk]
+                vis = np.take_along_axis(d, nbr, axis=-1) <= p.sensing_radius
+                take = lambda a: np.take_along_axis(a[:, None], nbr[..., None], axis=2)
+                slots[..., :kk, 0:2] = take(self.pos) - self.pos[:, :, None]
                 if p.observe_neighbor_velocity:
-                    slots[:, :kk, 2:4] = self.vel[nbr] - self.vel[:, None, :]
-                slots[:, :kk, -1] = 1.0
-                slots[:, :kk] *= vis[..., None]
-            cols.append(slots.reshape(n, -1))
-        cols.append(np.full((n, 1), p.safe_distance))
-        return np.concatenate(cols, axis=1)
+                    slots[..., :kk, 2:4] = take(self.vel) - self.vel[:, :, None]
+                slots[..., :kk, -1] = 1.0
+                slots[..., :kk, :] *= vis[..., None]
+            cols.append(slots.reshape(self.b, n, -1))
+        cols.append(np.full((self.b, n, 1), p.safe_distance))
+        return np.concatenate(cols, axis=-1)
 
     def step_env(self, action: np.ndarray):
-        """The bare transition: ``obs, reward, terminated, truncated, info`` (no reset)."""
+        """The bare transition of every world: ``obs, reward, terminated, truncated, info``."""
         p = self.p
         action = np.asarray(action, np.float64)
-        invalid = ~np.isfinite(action).all(axis=1)
-        a = np.clip(np.where(invalid[:, None], 0.0, action), -1.0, 1.0) * p.max_accel
+        invalid = ~np.isfinite(action).all(axis=-1)
+        a = np.clip(np.where(invalid[..., None], 0.0, action), -1.0, 1.0) * p.max_accel
         vel = (1.0 - p.damping) * self.vel + a * p.dt
         speed = np.sqrt((vel**2).sum(-1, keepdims=True))
-        vel = np.where(speed > p.max_speed, vel * (p.max_speed / np.maximum(speed, 1e-300)), vel)
+        vel = vel * np.minimum(1.0, p.max_speed / np.maximum(speed, 1e-12))
         pos = self.pos + vel * p.dt
-        h = p.arena_half_size
-        wall = np.abs(pos) > h
-        pos = np.clip(pos, -h, h)
+        wall = np.abs(pos) > self.h
+        pos = np.clip(pos, -self.h, self.h)
         vel[wall] = 0.0
         d_old = np.sqrt(((self.pos - self.goal) ** 2).sum(-1))
         self.pos, self.vel, self.t = pos, vel, self.t + 1
         d_goal = np.sqrt(((pos - self.goal) ** 2).sum(-1))
-        margin = self._dist().min(axis=1) - p.safe_distance
+        margin = self._dist().min(axis=-1) - p.safe_distance
         reached = d_goal < p.goal_radius
-        reward = np.where(
-            reached,
-            p.goal_reward,
-            np.where(
-                margin < 0,
-                p.collision_penalty,
-                np.where(
-                    margin < p.r_th,
-                    p.margin_penalty + p.margin_slope * np.where(margin < p.r_th, margin, 0.0),
-                    p.progress_scale * (d_old - d_goal),
-                ),
-            ),
+        collide = margin < 0
+        near = (margin >= 0) & (margin < p.r_th)
+        shaped = np.where(
+            near,
+            p.margin_penalty + p.margin_slope * np.where(near, margin, 0.0),
+            p.progress_scale * (d_old - d_goal),
         )
-        terminated = bool(p.terminate_on_success and reached.all())
-        truncated = (self.t >= p.episode_length) and not terminated
-        info = {"reached": reached, "collisions": margin < 0, "invalid_action": invalid}
+        if p.goal_first:
+            reward = np.where(
+                reached, p.goal_reward, np.where(collide, p.collision_penalty, shaped)
+            )
+        else:
+            reward = np.where(
+                collide, p.collision_penalty, np.where(reached, p.goal_reward, shaped)
+            )
+        terminated = reached.all(-1) if p.terminate_on_success else np.zeros(self.b, bool)
+        truncated = (self.t >= p.episode_length) & ~terminated
+        info = {"reached": reached, "collisions": collide, "invalid_action": invalid}
         return self.obs(), reward, terminated, truncated, info
 
     def step(self, action: np.ndarray):
-        """``step_env`` then, when the episode ended, a fresh scene (auto-reset)."""
+        """``step_env`` then a fresh scene in every world whose episode ended (auto-reset)."""
         obs, reward, terminated, truncated, info = self.step_env(action)
-        if terminated or truncated:
+        done = terminated | truncated
+        if done.any():
             info["final_obs"] = obs
-            obs = self.reset()
+            self.reset(done)
+            obs = self.obs()
         return obs, reward, terminated, truncated, info
 
 
-def bench_numpy(params: EnvParams, steps: int, reps: int, seed: int = 0) -> float:
-    """Best-of-``reps`` env-steps/s of ``NumpyWorld`` over ``steps`` random-action steps."""
-    world = NumpyWorld(params, seed)
+def _timed(run: Callable[[], object], units: int, min_time: float) -> Callable[[], float]:
+    """A repetition of ``run`` (``units`` env-steps per call) lasting at least ``min_time``
+    seconds: returns env-steps/s."""
+    t0 = time.perf_counter()
+    run()
+    calls = max(1, math.ceil(min_time / max(time.perf_counter() - t0, 1e-9)))
+
+    def rep() -> float:
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            run()
+        return calls * units / (time.perf_counter() - t0)
+
+    return rep
+
+
+def bench_numpy(
+    params: EnvParams, num_envs: int, steps: int, vectorized: bool, min_time: float, seed: int = 0
+) -> Callable[[], float]:
+    """A repetition timer (``_timed``) of ``num_envs`` NumPy worlds stepped ``steps`` times with
+    random actions: one ``NumpyWorlds`` of them all (``vectorized``) or a Python loop over
+    ``num_envs`` one-world ones."""
     rng = np.random.default_rng(seed + 1)
     n = params.num_robots
-    best = 0.0
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        for _ in range(steps):
-            world.step(rng.uniform(-1.0, 1.0, (n, 2)))
-        best = max(best, steps / (time.perf_counter() - t0))
-    return best
+    actions = rng.uniform(-1.0, 1.0, (steps, num_envs, n, 2))
+    if vectorized:
+        worlds = NumpyWorlds(params, num_envs, seed)
+
+        def run() -> None:
+            for a in actions:
+                worlds.step(a)
+    else:
+        singles = [NumpyWorlds(params, 1, seed + i) for i in range(num_envs)]
+
+        def run() -> None:
+            for a in actions:
+                for w, ai in zip(singles, a, strict=True):
+                    w.step(ai[None])
+
+    return _timed(run, num_envs * steps, min_time)
 
 
 # ---------------------------------------------------------------------------- JAX
-def _rollout_fn(env: MultiRobotEnv, params: EnvParams, num_envs: int, steps: int, mode: str):
-    n = params.num_robots
-    batched_step = jax.vmap(env.step, (0, 0, 0, None))
+def _scan_timer(
+    step, state, actions, num_envs: int, min_time: float
+) -> tuple[Callable[[], float], float]:
+    """Compiles ``lax.scan`` of ``step(key, state, action) -> (obs_sum, state)`` over the
+    pre-drawn ``actions [S, ...]`` of ``num_envs`` worlds (the state carried from call to call, so
+    episodes keep ending and resetting); returns a repetition timer and the compile seconds."""
+    steps = actions.shape[0]
 
-    def run(key, state):
-        def body(carry, _):
+    def program(key, state, actions):
+        def body(carry, action):
             key, state, acc = carry
-            key, k_act, k_step = jax.random.split(key, 3)
-            action = jax.random.uniform(k_act, (num_envs, n, 2), minval=-1.0, maxval=1.0)
-            if mode == "vmap_step":
-                keys = jax.random.split(k_step, num_envs)
-                obs, state, reward, *_ = batched_step(keys, state, action, params)
-            else:
-                obs, state, reward, *_ = env.step_batch(k_step, state, action, params)
+            key, k_step = jax.random.split(key)
+            total, state = step(k_step, state, action)
             # Consume obs and reward so that neither is dead code, as in a training loop.
-            return (key, state, acc + obs.sum() + reward.sum()), None
+            return (key, state, acc + total), None
 
-        (key, state, acc), _ = jax.lax.scan(body, (key, state, jnp.float32(0.0)), None, steps)
+        (key, state, acc), _ = jax.lax.scan(body, (key, state, jnp.float32(0.0)), actions)
         return key, state, acc
 
-    return jax.jit(run)
+    key = jax.random.key(0)
+    t0 = time.perf_counter()
+    compiled = jax.jit(program).lower(key, state, actions).compile()
+    compile_s = time.perf_counter() - t0
+    carry = [key, state]
+
+    def run() -> None:
+        carry[0], carry[1], acc = compiled(carry[0], carry[1], actions)
+        jax.block_until_ready(acc)
+        if not bool(jnp.isfinite(acc)):
+            raise RuntimeError("non-finite rollout")
+
+    return _timed(run, num_envs * steps, min_time), compile_s
 
 
 def bench_jax(
-    params: EnvParams, num_envs: int, steps: int, reps: int, mode: str, min_time: float = 0.05
-) -> tuple[float, float]:
-    """``(best env-steps/s, compile seconds)`` for ``num_envs`` worlds scanned ``steps`` steps.
-
-    ``mode`` is ``"vmap_step"`` (``vmap(env.step)``) or ``"step_batch"`` (``env.step_batch``).
-    Each repetition runs enough consecutive scans to last at least ``min_time`` seconds, carrying
-    the state over, so that episodes keep ending and resetting as in training.
-    """
+    params: EnvParams,
+    num_envs: int,
+    steps: int,
+    mode: str,
+    min_time: float,
+    staggered: bool = False,
+) -> tuple[Callable[[], float], float]:
+    """``(repetition timer, compile seconds)`` of ``num_envs`` worlds of ``envs`` scanned
+    ``steps`` steps; ``mode`` is ``"vmap_step"`` (``vmap(env.step)``) or ``"step_batch"``."""
     env = MultiRobotEnv()
-    key = jax.random.key(0)
-    _, state = jax.jit(env.reset_batch, static_argnums=(1, 2))(key, params, num_envs)
-    fn = _rollout_fn(env, params, num_envs, steps, mode)
-    t0 = time.perf_counter()
-    compiled = fn.lower(key, state).compile()
-    compile_s = time.perf_counter() - t0
+    n = params.num_robots
+    _, state = jax.jit(env.reset_batch, static_argnums=(1, 2))(jax.random.key(1), params, num_envs)
+    if staggered:
+        state = state.replace(time=jnp.arange(num_envs, dtype=jnp.int32) % params.episode_length)
+    actions = jax.random.uniform(jax.random.key(2), (steps, num_envs, n, 2), minval=-1, maxval=1)
+    vstep = jax.vmap(env.step, (0, 0, 0, None))
 
-    key, state, acc = compiled(key, state)  # warm-up run
-    jax.block_until_ready(acc)
-    t0 = time.perf_counter()
-    key, state, acc = compiled(key, state)
-    jax.block_until_ready(acc)
-    calls = max(1, math.ceil(min_time / max(time.perf_counter() - t0, 1e-9)))
-    best = 0.0
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        for _ in range(calls):
-            key, state, acc = compiled(key, state)
-        jax.block_until_ready((state, acc))
-        best = max(best, calls * num_envs * steps / (time.perf_counter() - t0))
-    if not bool(jnp.isfinite(acc)):
-        raise RuntimeError(f"non-finite rollout in {mode} with {num_envs} worlds")
-    return best, compile_s
+    def step(key, state, action):
+        if mode == "vmap_step":
+            obs, state, reward, *_ = vstep(jax.random.split(key, num_envs), state, action, params)
+        elif mode == "step_batch":
+            obs, state, reward, *_ = env.step_batch(key, state, action, params)
+        else:
+            raise ValueError(f"mode must be 'vmap_step' or 'step_batch', got {mode!r}")
+        return obs.sum() + reward.sum(), state
+
+    return _scan_timer(step, state, actions, num_envs, min_time)
+
+
+def bench_jaxmarl(
+    num_envs: int, steps: int, min_time: float
+) -> tuple[Callable[[], float], float] | None:
+    """``(repetition timer, compile seconds)`` of JaxMARL's ``MPE_simple_spread_v3`` (3 agents,
+    continuous actions uniform in [0, 1]^5), ``vmap`` of its auto-resetting ``step`` with one key
+    per world and step, in the same harness as ``bench_jax``; ``None`` without ``jaxmarl``."""
+    try:
+        import jaxmarl
+    except ImportError:
+        return None
+    env = jaxmarl.make("MPE_simple_spread_v3", action_type="Continuous")
+    agents = env.agents
+    _, state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(1), num_envs))
+    actions = jax.random.uniform(jax.random.key(2), (steps, len(agents), num_envs, 5))
+    vstep = jax.vmap(env.step)
+
+    def step(key, state, action):
+        acts = {a: action[i] for i, a in enumerate(agents)}
+        obs, state, reward, _, _ = vstep(jax.random.split(key, num_envs), state, acts)
+        total = sum(o.sum() for o in obs.values()) + sum(r.sum() for r in reward.values())
+        return total, state
+
+    return _scan_timer(step, state, actions, num_envs, min_time)
 
 
 # ---------------------------------------------------------------------------- report
-def _fmt(rate: float) -> str:
+def _fmt(rate: float | None) -> str:
+    if rate is None:
+        return "-"
     return f"{rate / 1e6:.3f} M" if rate >= 1e5 else f"{rate / 1e3:.1f} k"
+
+
+def _ratio(a: float | None, b: float | None) -> str:
+    return "-" if a is None or b is None else f"{a / b:.1f}x"
 
 
 def machine() -> str:
@@ -231,17 +328,108 @@ def machine() -> str:
     except AttributeError:  # not on Linux
         usable = os.cpu_count()
     dev = jax.devices()[0]
+    try:
+        load = " load {:.1f} {:.1f} {:.1f},".format(*os.getloadavg())
+    except OSError:
+        load = ""
     return (
         f"{platform.machine()} {platform.processor() or platform.system()}, "
-        f"{os.cpu_count()} CPUs ({usable} usable), jax {jax.__version__}, "
+        f"{os.cpu_count()} CPUs ({usable} usable),{load} jax {jax.__version__}, "
         f"backend {jax.default_backend()} ({dev.device_kind}), numpy {np.__version__}, "
         f"python {platform.python_version()}"
     )
 
 
+def _jaxmarl_version() -> str | None:
+    try:
+        from importlib.metadata import version
+
+        return version("jaxmarl")
+    except Exception:  # not installed
+        return None
+
+
+def measure(
+    sizes: list[int],
+    steps: int,
+    reps: int,
+    min_time: float,
+    staggered: bool,
+    numpy_loop_max: int,
+) -> list[dict]:
+    """One row per world count: best env-steps/s of every contestant (``None``: not run)."""
+    params = EnvParams()
+    rows = []
+    for b in sizes:
+        timers: dict[str, Callable[[], float]] = {}
+        compile_s: dict[str, float] = {}
+        for mode in ("vmap_step", "step_batch"):
+            timers[mode], compile_s[mode] = bench_jax(params, b, steps, mode, min_time)
+            if staggered:
+                name = f"{mode}_staggered"
+                timers[name], compile_s[name] = bench_jax(params, b, steps, mode, min_time, True)
+        jm = bench_jaxmarl(b, steps, min_time)
+        if jm is not None:
+            timers["jaxmarl"], compile_s["jaxmarl"] = jm
+        np_steps = max(2, min(steps, 20000 // b))
+        timers["numpy_vectorized"] = bench_numpy(params, b, np_steps, True, min_time)
+        if b <= numpy_loop_max:
+            timers["numpy_loop"] = bench_numpy(params, b, max(2, np_steps // 10), False, min_time)
+        best = dict.fromkeys(timers, 0.0)
+        for _ in range(reps):  # contestants in turn, repetition by repetition
+            for name, rep in timers.items():
+                best[name] = max(best[name], rep())
+        row = {"worlds": b, "compile_s": compile_s}
+        for name in (
+            "vmap_step",
+            "step_batch",
+            "vmap_step_staggered",
+            "step_batch_staggered",
+            "jaxmarl",
+            "numpy_loop",
+            "numpy_vectorized",
+        ):
+            row[name] = best.get(name)
+        rows.append(row)
+        print(f"  {b} worlds done", flush=True)
+    return rows
+
+
+def report(rows: list[dict], staggered: bool) -> None:
+    print(
+        "\n| worlds | `vmap(env.step)` | `env.step_batch` | JaxMARL simple_spread "
+        "| vmap / JaxMARL | step_batch / JaxMARL | NumPy loop | NumPy vectorized "
+        "| vmap / NumPy vec. | step_batch / NumPy vec. |"
+    )
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for r in rows:
+        vm, sb, jm, vec = r["vmap_step"], r["step_batch"], r["jaxmarl"], r["numpy_vectorized"]
+        print(
+            f"| {r['worlds']} | {_fmt(vm)} | {_fmt(sb)} | {_fmt(jm)} | {_ratio(vm, jm)} "
+            f"| {_ratio(sb, jm)} | {_fmt(r['numpy_loop'])} | {_fmt(vec)} | {_ratio(vm, vec)} "
+            f"| {_ratio(sb, vec)} |"
+        )
+    if staggered:
+        print(
+            "\nStaggered episodes (world b starts at time b % episode_length: some world "
+            "finishes on every step):\n"
+        )
+        print(
+            "| worlds | `vmap(env.step)` | `env.step_batch` "
+            "| vmap / JaxMARL | step_batch / JaxMARL |"
+        )
+        print("|---:|---:|---:|---:|---:|")
+        for r in rows:
+            vm, sb, jm = r["vmap_step_staggered"], r["step_batch_staggered"], r["jaxmarl"]
+            print(
+                f"| {r['worlds']} | {_fmt(vm)} | {_fmt(sb)} | {_ratio(vm, jm)} | {_ratio(sb, jm)} |"
+            )
+    print("\ncompile seconds:", {r["worlds"]: r["compile_s"] for r in rows})
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="fewer repetitions and NumPy steps")
+    ap.add_argument("--quick", action="store_true", help="1 and 1024 worlds, 2 repetitions")
     ap.add_argument(
         "--sizes",
         type=int,
@@ -251,47 +439,32 @@ def main(argv: list[str] | None = None) -> dict:
     )
     ap.add_argument("--steps", type=int, default=100, help="lax.scan length")
     ap.add_argument("--reps", type=int, default=None, help="repetitions (best is kept)")
-    ap.add_argument("--numpy-steps", type=int, default=None, help="steps of the NumPy loop")
+    ap.add_argument("--min-time", type=float, default=0.2, help="seconds per repetition")
+    ap.add_argument("--staggered", action="store_true", help="also staggered episode starts")
+    ap.add_argument(
+        "--numpy-loop-max", type=int, default=4096, help="largest world count of the NumPy loop"
+    )
     ap.add_argument("--json", default=None, help="also write the results to this JSON file")
     args = ap.parse_args(argv)
     reps = args.reps or (2 if args.quick else 5)
-    np_steps = args.numpy_steps or (3000 if args.quick else 20000)
     sizes = args.sizes or ([1, 1024] if args.quick else [1, 64, 1024, 4096])
 
     params = EnvParams()
     print(f"machine: {machine()}")
+    print(f"jaxmarl: {_jaxmarl_version() or 'not installed'}")
     print(
         f"world: {params.num_robots} robots, k={params.num_neighbors}, "
-        f"episode_length={params.episode_length}, scan {args.steps} steps, best of {reps}\n"
+        f"obs_dim={obs_dim(params)}, "
+        f"episode_length={params.episode_length}; scan {args.steps} steps, best of {reps}"
     )
-    np_rate = bench_numpy(params, np_steps, reps)
-    rows = []
-    for b in sizes:
-        vm, vm_c = bench_jax(params, b, args.steps, reps, "vmap_step")
-        sb, sb_c = bench_jax(params, b, args.steps, reps, "step_batch")
-        rows.append(
-            {
-                "worlds": b,
-                "vmap_step": vm,
-                "vmap_step_compile_s": vm_c,
-                "step_batch": sb,
-                "step_batch_compile_s": sb_c,
-            }
-        )
-
-    print(
-        "| worlds | `vmap(env.step)` env-steps/s | `env.step_batch` env-steps/s "
-        "| vs NumPy (vmap / step_batch) | compile s (vmap / step_batch) |"
-    )
-    print("|---:|---:|---:|---:|---:|")
-    for r in rows:
-        print(
-            f"| {r['worlds']} | {_fmt(r['vmap_step'])} | {_fmt(r['step_batch'])} "
-            f"| {r['vmap_step'] / np_rate:.1f}x / {r['step_batch'] / np_rate:.1f}x "
-            f"| {r['vmap_step_compile_s']:.2f} / {r['step_batch_compile_s']:.2f} |"
-        )
-    print(f"| NumPy loop, 1 world | {_fmt(np_rate)} | | 1.0x | |")
-    result = {"machine": machine(), "numpy": np_rate, "rows": rows, "steps": args.steps}
+    rows = measure(sizes, args.steps, reps, args.min_time, args.staggered, args.numpy_loop_max)
+    report(rows, args.staggered)
+    result = {
+        "machine": machine(),
+        "jaxmarl": _jaxmarl_version(),
+        "rows": rows,
+        "steps": args.steps,
+    }
     if args.json:
         with open(args.json, "w") as f:
             json.dump(result, f, indent=2)
