@@ -61,16 +61,20 @@ def _grid_fallback(
     random first cell), assigned to the robots in random order, each point jittered within its
     cell's slack."""
     num = active.shape[0]
-    k_off, k_perm, k_jit = jax.random.split(key, 3)
+    u = jax.random.uniform(key, (3 * num + 1,))  # one draw: order, first cell, jitter
     sep = min_sep * (1 + 2 * SEPARATION_SLACK)
     m = jnp.maximum(jnp.floor(2 * half / sep), 1.0).astype(jnp.int32)  # cells per side
     cell = 2 * half / m
-    order = jnp.argsort(jnp.where(active, jax.random.uniform(k_perm, (num,)), 2.0))
-    rank = jnp.zeros((num,), jnp.int32).at[order].set(jnp.arange(num, dtype=jnp.int32))
-    idx = (jax.random.randint(k_off, (), 0, m * m) + rank) % (m * m)
+    # each robot's place in a random order of the active ones (ties to the lower index), so the
+    # active robots take ranks 0, 1, ... and distinct cells
+    order = jnp.where(active, u[:num], 2.0)
+    lower = np.arange(num)[None, :] < np.arange(num)[:, None]
+    rank = ((order[None, :] < order[:, None]) | ((order[None, :] == order[:, None]) & lower)).sum(1)
+    first = jnp.floor(u[num] * (m * m).astype(jnp.float32)).astype(jnp.int32)
+    idx = (first + rank) % (m * m)
     centre = -half + cell * (jnp.stack([idx % m, idx // m], axis=-1) + 0.5)
     slack = jnp.maximum(cell - sep, 0.0) / 2
-    return centre + jax.random.uniform(k_jit, (num, 2), minval=-1.0, maxval=1.0) * slack
+    return centre + (2 * u[num + 1 :].reshape(num, 2) - 1) * slack
 
 
 def _place_apart(

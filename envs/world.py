@@ -582,7 +582,9 @@ class MultiRobotEnv:
         fields = [state.pos[nbr] - state.pos[:, None, :]]
         if params.observe_neighbor_velocity:
             fields.append(state.vel[nbr] - state.vel[:, None, :])
-        slot = jnp.concatenate(fields, axis=-1) * visible
+        # a select, not a product: a slot picked for want of visible robots may be an inactive
+        # one, and those may hold any value (inf * 0 is nan)
+        slot = jnp.where(visible, jnp.concatenate(fields, axis=-1), 0.0)
         slot = jnp.concatenate([slot, visible.astype(slot.dtype)], axis=-1)
         return jnp.pad(slot, ((0, 0), (0, k - kk), (0, 0)))
 

@@ -1,8 +1,9 @@
-"""Tests of the multi-robot world (``envs``): API, dynamics, reward, observation, auto-reset, input.
+"""Tests of the multi-robot world (``envs``): API, dynamics, reward, observation, padded slots,
+scenes, auto-reset, input.
 
-The dynamics, the reward (Eq. (13)) and the observation (Eq. (11)) are checked step by step
-against the plain NumPy reference below, written from the task's specification and sharing no
-code with ``envs``.
+The dynamics, the reward (Eq. (13)), both observation readings (Eq. (11)) and the global state
+(Eq. (12)) are checked step by step against the plain NumPy reference below, written from the
+specification (``envs`` docstrings) and sharing no code with ``envs``.
 """
 
 from __future__ import annotations
@@ -17,13 +18,21 @@ import pytest
 
 import envs
 from envs import EnvParams, EnvState, MultiRobotEnv, obs_dim, obs_layout, scenarios
+from envs._ops import only_where
+from envs.world import placement_capacity
 
 ENV = MultiRobotEnv()
 KEY = jax.random.key(0)
-NKEYS = 1000
-KEYS = jax.random.split(KEY, NKEYS)  # KEYS[0] is also the key of the single-scene checks
+CAP = placement_capacity(0.3)  # robots per m^2 that validate_params lets a reset place
+NKEYS = 500  # scenes per batched draw: every batched reset and scene draw uses this many keys,
+KEYS = jax.random.split(KEY, NKEYS)  # so that each team size compiles once
 
-B = 6  # the batch size of every batched test (one compile each)
+B = 6  # the batch size of the batched step tests (one compile each)
+P_PADDED = EnvParams(
+    num_robots=5, min_team_size=2, density_min=1.0, density_max=3.0, episode_length=20
+)
+"""Five slots, teams of 2 to 5, per-episode arenas at 1-3 robots/m^2: most tests step this world,
+changing only traced fields, so that they share its compiled programs."""
 
 # Module-level jitted entry points: params travel as an argument, so one compile serves every
 # configuration with the same static fields and shapes. Each counts its traces (a Python side
@@ -45,47 +54,83 @@ J_RESET = _counted("reset", ENV.reset)
 J_STEP_BATCH = _counted("step_batch", ENV.step_batch)
 J_VSTEP = _counted("vmap_step", jax.vmap(ENV.step, (0, 0, 0, None)))
 J_VSTEP_ENV = jax.jit(jax.vmap(ENV.step_env, (None, 0, 0, None)))
+J_VRESET = jax.jit(jax.vmap(ENV.reset, (0, None)))
 J_RESET_BATCH = jax.jit(ENV.reset_batch, static_argnums=(2,))
 J_OBS = jax.jit(ENV.get_obs)
-# scenarios.random over a batch of keys: one compile per team size, arena and spacing traced
-J_RANDOM = jax.jit(jax.vmap(scenarios.random, (0, None, None, None)), static_argnums=(1,))
-J_VOBS = jax.jit(jax.vmap(ENV.get_obs, (0, None)))
+J_VIEWS = jax.jit(jax.vmap(lambda s, p: (ENV.get_obs(s, p), ENV.global_state(s, p)), (0, None)))
+# scenarios.random over a batch of keys: one compile per team size and max_tries, the arena and
+# the spacing traced
+J_RANDOM = jax.jit(
+    lambda keys, n, h, s, t, a: jax.vmap(lambda k: scenarios.random(k, n, h, s, t, active=a))(keys),
+    static_argnums=(1, 4),
+)
 
 
-def make_state(pos, goal, vel=None, time=0) -> EnvState:
+def random_scenes(n, half, sep=0.3, max_tries=None, active=None):
+    """``NKEYS`` scenes ``scenarios.random(KEYS[i], n, half, sep, max_tries, active=...)``."""
+    a = np.ones(n, bool) if active is None else np.asarray(active, bool)
+    return J_RANDOM(KEYS, n, half, sep, max_tries, jnp.asarray(a))
+
+
+def make_state(pos, goal, vel=None, time=0, active=None, arena=1.0) -> EnvState:
     pos = jnp.asarray(pos, jnp.float32)
+    n = pos.shape[0]
     return EnvState(
         pos=pos,
         vel=jnp.zeros_like(pos) if vel is None else jnp.asarray(vel, jnp.float32),
         goal=jnp.asarray(goal, jnp.float32),
+        active=jnp.ones(n, bool) if active is None else jnp.asarray(active, bool),
+        arena=jnp.asarray(arena, jnp.float32),
         time=jnp.asarray(time, jnp.int32),
     )
 
 
-def min_pair_distance(x) -> float:
+def min_pair_distance(x, active=None) -> np.ndarray:
+    """Smallest pairwise distance of ``x [..., n, 2]`` over the active points (inf below two)."""
     x = np.asarray(x, np.float64)
-    d = np.linalg.norm(x[..., :, None, :] - x[..., None, :, :], axis=-1)
     n = x.shape[-2]
-    d[..., np.arange(n), np.arange(n)] = np.inf
-    return d.min(axis=(-1, -2))
+    d = np.linalg.norm(x[..., :, None, :] - x[..., None, :, :], axis=-1)
+    off = ~np.eye(n, dtype=bool)
+    if active is not None:
+        a = np.asarray(active, bool)
+        off = off & a[..., :, None] & a[..., None, :]
+    return np.where(off, d, np.inf).min(axis=(-1, -2))
+
+
+def smallest_accepted_half(n: int, sep: float = 0.3) -> float:
+    """The smallest fixed arena half-size in which ``validate_params`` accepts ``n`` robots."""
+    h = math.sqrt(n / placement_capacity(sep)) / 2
+    while int(placement_capacity(sep) * (2 * h) ** 2) < n:
+        h *= 1.0001
+    return h
+
+
+def assert_trees_equal(a, b, atol=0.0):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=atol, rtol=0)
 
 
 # ------------------------------------------------------------------ NumPy reference
-# Cases of Eq. (13), in the paper's order.
+# Cases of Eq. (13), in the paper's order; -1 for an inactive slot.
 GOAL, COLLISION, MARGIN, PROGRESS = range(4)
 TOL = 1e-5  # float32 vs float64: quantities this close to a threshold are not compared
 
 
-def ref_step(pos, vel, goal, action, p: EnvParams) -> dict:
-    """One transition of the specified world, in float64 and plain Python/NumPy."""
+def ref_step(pos, vel, goal, action, active, arena, p: EnvParams) -> dict:
+    """One transition of the specified world, in float64 and plain Python/NumPy. Inactive slots
+    take no part: no action, no reward (0), never reached, never in collision, never a
+    neighbour; their own new position and velocity are left unspecified (``nan`` here)."""
     pos, vel, goal, action = (np.array(x, np.float64) for x in (pos, vel, goal, action))
+    active = np.asarray(active, bool)
+    h = float(arena)
     n = pos.shape[0]
-    invalid = np.array([not np.all(np.isfinite(a)) for a in action])
-    new_v = np.zeros_like(vel)
-    new_p = np.zeros_like(pos)
+    invalid = np.array([active[i] and not np.all(np.isfinite(action[i])) for i in range(n)])
+    new_p = np.full_like(pos, np.nan)
+    new_v = np.full_like(pos, np.nan)
     unclipped = np.zeros_like(pos)
     speed_capped = np.zeros(n, bool)
-    for i in range(n):
+    wall = np.zeros((n, 2), bool)
+    for i in np.flatnonzero(active):
         a = np.zeros(2) if invalid[i] else np.clip(action[i], -1.0, 1.0) * p.max_accel
         v = (1.0 - p.damping) * vel[i] + a * p.dt
         s = math.hypot(v[0], v[1])
@@ -95,31 +140,41 @@ def ref_step(pos, vel, goal, action, p: EnvParams) -> dict:
         x = pos[i] + v * p.dt
         unclipped[i] = x
         for ax in range(2):
-            if abs(x[ax]) > p.arena_half_size:
-                x[ax] = math.copysign(p.arena_half_size, x[ax])
+            if abs(x[ax]) > h:
+                x[ax] = math.copysign(h, x[ax])
                 v[ax] = 0.0
+                wall[i, ax] = True
         new_p[i], new_v[i] = x, v
 
     reward = np.zeros(n)
-    case = np.zeros(n, int)
+    case = np.full(n, -1)
     ambiguous = np.zeros(n, bool)
     margin = np.full(n, np.inf)
-    d_goal = np.array([math.dist(new_p[i], goal[i]) for i in range(n)])
-    for i in range(n):
-        others = [math.dist(new_p[i], new_p[j]) for j in range(n) if j != i]
+    d_goal = np.zeros(n)
+    pairs, ambiguous_pairs, closest = 0, False, math.inf
+    for i in np.flatnonzero(active):
+        d_goal[i] = math.dist(new_p[i], goal[i])
+        others = [math.dist(new_p[i], new_p[j]) for j in np.flatnonzero(active) if j != i]
+        for j in np.flatnonzero(active):
+            if j > i:
+                dij = math.dist(new_p[i], new_p[j])
+                pairs += dij < p.safe_distance
+                ambiguous_pairs |= abs(dij - p.safe_distance) < TOL
+                closest = min(closest, dij)
         d = min(others) - p.safe_distance if others else math.inf
         margin[i] = d
         progress = math.dist(pos[i], goal[i]) - d_goal[i]
-        if d_goal[i] < p.goal_radius:
+        at_goal, hit = d_goal[i] < p.goal_radius, d < 0
+        if at_goal and (p.goal_first or not hit):
             case[i], reward[i] = GOAL, p.goal_reward
-        elif d < 0:
+        elif hit:
             case[i], reward[i] = COLLISION, p.collision_penalty
-        elif 0 < d < p.r_th:
+        elif 0 <= d < p.r_th:
             case[i], reward[i] = MARGIN, p.margin_penalty + p.margin_slope * d
         else:
             case[i], reward[i] = PROGRESS, p.progress_scale * progress
         ambiguous[i] = abs(d_goal[i] - p.goal_radius) < TOL or abs(d) < TOL or abs(d - p.r_th) < TOL
-    wall_ambiguous = np.abs(np.abs(unclipped) - p.arena_half_size) < TOL
+    wall_ambiguous = (np.abs(np.abs(unclipped) - h) < TOL).any(axis=1)
     return {
         "pos": new_p,
         "vel": new_v,
@@ -127,35 +182,52 @@ def ref_step(pos, vel, goal, action, p: EnvParams) -> dict:
         "case": case,
         "ambiguous": ambiguous,
         "wall_ambiguous": wall_ambiguous,
-        "wall": np.abs(unclipped) > p.arena_half_size,
+        "wall": wall.any(axis=1),
         "speed_capped": speed_capped,
-        "reached": d_goal < p.goal_radius,
+        "reached": active & (d_goal < p.goal_radius),
         "collisions": margin < 0,
-        "min_distance": (min(margin) + p.safe_distance) if n > 1 else math.inf,
+        "collision_pairs": pairs,
+        "ambiguous_pairs": ambiguous_pairs,
+        "min_distance": closest,
+        "goal_distance": d_goal,
         "invalid": invalid,
     }
 
 
-def ref_obs(pos, vel, goal, p: EnvParams) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. (11) per robot and a per-robot flag: True where a distance tie makes the order moot."""
+def ref_obs(pos, vel, goal, active, arena, p: EnvParams) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. (11) per slot (zero rows for inactive slots) and a per-slot flag: True where a
+    distance tie or a distance at the sensing radius makes the neighbour slots moot."""
     pos, vel, goal = (np.array(x, np.float64) for x in (pos, vel, goal))
+    active = np.asarray(active, bool)
+    h, r = float(arena), p.sensing_radius
     n, k = pos.shape[0], p.num_neighbors
     width = 5 if p.observe_neighbor_velocity else 3
-    rows, tie = [], np.zeros(n, bool)
-    for i in range(n):
+    d_obs = p.index_slots + (6 if p.obs_mode == "paper" else 8) + k * width + 1
+    rows, tie = np.zeros((n, d_obs)), np.zeros(n, bool)
+    for i in np.flatnonzero(active):
         row = []
         if p.index_slots:
             code = [0.0] * p.index_slots
             code[i % p.index_slots] = 1.0
             row += code
-        row += [*vel[i], *pos[i], *(goal[i] - pos[i])]
-        others = sorted((math.dist(pos[i], pos[j]), j) for j in range(n) if j != i)
+        row += [*vel[i]]
+        g = goal[i] - pos[i]
+        if p.obs_mode == "paper":
+            row += [*pos[i], *g]
+        else:
+            length = math.hypot(*g)
+            if length > p.goal_obs_clip:
+                g = g * (p.goal_obs_clip / length)
+            row += [*g]
+            x, y = pos[i]
+            row += [min(h - x, r), min(h + x, r), min(h - y, r), min(h + y, r)]
+        others = sorted((math.dist(pos[i], pos[j]), j) for j in np.flatnonzero(active) if j != i)
         ds = [d for d, _ in others[: k + 1]]
         tie[i] = any(b - a < TOL for a, b in zip(ds, ds[1:], strict=False)) or any(
-            abs(d - p.sensing_radius) < TOL for d in ds
+            abs(d - r) < TOL for d in ds
         )
         for s in range(k):
-            if s < len(others) and others[s][0] <= p.sensing_radius:
+            if s < len(others) and others[s][0] <= r:
                 j = others[s][1]
                 row += [*(pos[j] - pos[i])]
                 if p.observe_neighbor_velocity:
@@ -164,27 +236,31 @@ def ref_obs(pos, vel, goal, p: EnvParams) -> tuple[np.ndarray, np.ndarray]:
             else:
                 row += [0.0] * width
         row.append(p.safe_distance)
-        rows.append(row)
-    return np.array(rows), tie
+        rows[i] = row
+    return rows, tie
 
 
-def ref_global_state(pos, vel, goal, p: EnvParams) -> np.ndarray:
-    parts = [np.ravel(pos), np.ravel(goal)]
+def ref_global_state(pos, vel, goal, active, p: EnvParams) -> np.ndarray:
+    m = np.asarray(active, bool)[:, None]
+    parts = [np.where(m, pos, 0.0).ravel(), np.where(m, goal, 0.0).ravel()]
     if p.global_state_velocities:
-        parts.append(np.ravel(vel))
+        parts.append(np.where(m, vel, 0.0).ravel())
     return np.concatenate(parts)
 
 
 # ------------------------------------------------------------------ public names, defaults
 def test_public_names_and_defaults():
-    for name in ("EnvParams", "EnvState", "MultiRobotEnv", "scenarios"):
+    for name in ("EnvParams", "EnvState", "MultiRobotEnv", "scenarios", "obs_dim", "obs_layout"):
         assert hasattr(envs, name)
     for name in ("random", "crossing", "one_sided", "bilateral", "circle_swap"):
         assert callable(getattr(envs.scenarios, name))
     p = EnvParams()
     spec = dict(
         num_robots=3,
+        min_team_size=0,
         arena_half_size=1.0,
+        density_min=0.0,
+        density_max=0.0,
         dt=0.1,
         damping=0.25,
         max_accel=1.0,
@@ -193,136 +269,224 @@ def test_public_names_and_defaults():
         safe_distance=0.3,
         r_th=0.2,
         episode_length=50,
-        num_neighbors=2,
-        sensing_radius=math.inf,
+        obs_mode="relative",
+        num_neighbors=4,
+        sensing_radius=1.0,
+        goal_obs_clip=2.0,
+        index_slots=0,
+        observe_neighbor_velocity=True,
+        global_state_velocities=False,
         goal_reward=1.0,
         collision_penalty=-0.35,
         margin_penalty=-0.35,
         margin_slope=0.05,
+        progress_scale=1.0,
+        goal_first=True,
         terminate_on_success=False,
     )
     for field, value in spec.items():
         assert getattr(p, field) == value, field
+    assert p.team_range == (3, 3)
+    assert EnvParams(num_robots=8, min_team_size=2).team_range == (2, 8)
     _, state = J_RESET(KEY, p)
-    for field in ("pos", "vel", "goal", "time"):
+    for field in ("pos", "vel", "goal", "active", "arena", "time"):
         assert hasattr(state, field)
     assert ENV.num_actions() == 2
-    assert ENV.obs_dim(p) == obs_dim(p)
+    assert ENV.obs_dim(p) == obs_dim(p) == 2 + 2 + 4 + 4 * 5 + 1
+    with pytest.raises(AttributeError):  # frozen dataclasses
+        p.num_robots = 4
+    with pytest.raises(AttributeError):
+        state.time = 3
 
 
 # ------------------------------------------------------------------ scenarios
-SCENARIO_CALLS = {
-    "crossing": lambda key: scenarios.crossing(key),
-    "one_sided": lambda key: scenarios.one_sided(key),
-    "bilateral": lambda key: scenarios.bilateral(key),
-    "circle_swap": lambda key: scenarios.circle_swap(key),
-}
-
-
 @pytest.mark.parametrize("name", sorted(scenarios.SCENARIOS))
 def test_scenario_api_and_reset_to(name):
     fn = scenarios.get(name)
     assert fn is scenarios.SCENARIOS[name]
     n, half = scenarios.scenario_arena(name)
     p = EnvParams(num_robots=n, arena_half_size=half)
-    if name == "random":  # vmapped and jitted: row 0 is scenarios.random(KEYS[0])
-        starts, goals = (a[0] for a in J_RANDOM(KEYS, n, half, p.safe_distance))
+    if name == "random":  # vmapped and jitted
+        starts, goals = (a[0] for a in random_scenes(n, half))
     else:
         starts, goals = fn(KEYS[0])
-    for a in (starts, goals):
-        assert isinstance(a, jax.Array)
-        assert a.shape == (n, 2)
-        assert jnp.issubdtype(a.dtype, jnp.floating)
-        assert np.isfinite(np.asarray(a)).all()
-        assert np.abs(np.asarray(a)).max() <= half
-        assert min_pair_distance(a) >= p.safe_distance if n > 1 else True
-    if name != "random":  # a pure function of the key, jittable
-        s2, g2 = jax.jit(SCENARIO_CALLS[name])(KEYS[0])
+        s2, g2 = jax.jit(fn)(KEYS[0])  # a pure function of the key, jittable
         np.testing.assert_allclose(s2, starts, atol=1e-6)
         np.testing.assert_allclose(g2, goals, atol=1e-6)
+    for a in (starts, goals):
+        assert isinstance(a, jax.Array)
+        assert a.shape == (n, 2) and jnp.issubdtype(a.dtype, jnp.floating)
+        assert np.isfinite(np.asarray(a)).all()
+        assert np.abs(np.asarray(a)).max() <= half
+        assert min_pair_distance(a) >= p.safe_distance
 
-    # reset_to with the concrete scene: validated while tracing (the arrays are constants), then
-    # compiled as one program; the eager call is exercised by the bad-input tests
-    obs, state = jax.jit(lambda: ENV.reset_to(starts, goals, p))()
+    obs, state = ENV.reset_to(starts, goals, p, half)
     assert obs.shape == (n, obs_dim(p)) and obs.dtype == jnp.float32
     np.testing.assert_allclose(state.pos, starts, atol=1e-6)
     np.testing.assert_allclose(state.goal, goals, atol=1e-6)
-    assert not np.asarray(state.vel).any()
+    assert not np.asarray(state.vel).any() and np.asarray(state.active).all()
     assert int(state.time) == 0 and state.time.dtype == jnp.int32
-    assert state.pos.dtype == jnp.float32 and state.pos.shape == (n, 2)
+    assert float(state.arena) == pytest.approx(half)
 
 
-@pytest.mark.parametrize(
-    "fn, n",
-    [
-        (lambda key, j: scenarios.crossing(key, jitter=j), 3),
-        (lambda key, j: scenarios.one_sided(key, num_robots=6, jitter=j), 6),
-        (lambda key, j: scenarios.bilateral(key, num_robots=12, jitter=j), 12),
-        (lambda key, j: scenarios.circle_swap(key, num_robots=7, jitter=j), 7),
-        (lambda key, j: scenarios.circle_swap(key, num_robots=12, jitter=j), 12),
-    ],
-)
-def test_fixed_scenarios_sizes_and_jitter(fn, n):
-    s0, g0 = fn(None, 0.0)
-    assert s0.shape == g0.shape == (n, 2)
-    sa, ga = fn(jax.random.key(1), 0.02)
-    sb, gb = fn(jax.random.key(1), 0.02)
-    sc, _ = fn(jax.random.key(2), 0.02)
-    np.testing.assert_array_equal(sa, sb)
-    np.testing.assert_array_equal(ga, gb)
+FIXED_SIZES = {
+    "one_sided": range(1, 33),
+    "bilateral": range(2, 33, 2),
+    "circle_swap": range(2, 33),
+    "crossing": [3],
+}
+
+
+@pytest.mark.parametrize("name", sorted(FIXED_SIZES))
+def test_fixed_scenes_inside_arena_and_separated_for_every_team_size_and_jitter(name):
+    """Unjittered: at least ``WALL_MARGIN`` inside the walls and pairwise >= 0.3 m. With any
+    jitter up to ``JITTER_TOLERANCE`` (0.05 m per axis): the worst case, where every point moves
+    to the corner of its jitter box that brings it closest to another, still keeps 0.3 m and stays
+    inside the arena; so do 64 random jitters of the designed size and of the largest one."""
+    fn, j = scenarios.get(name), scenarios.JITTER_TOLERANCE
+    assert j == 0.05
+    sizes = list(FIXED_SIZES[name])
+    jittered_sizes = sorted({scenarios.scenario_arena(name)[0], sizes[-1]})
+
+    def scene(n, key=None, jitter=0.0):
+        return fn(key, jitter=jitter) if name == "crossing" else fn(key, n, jitter=jitter)
+
+    def every_scene(keys):  # one program for every size
+        clean = [scene(n) for n in sizes]
+        jittered = [jax.vmap(lambda k, n=n: scene(n, k, j))(keys) for n in jittered_sizes]
+        return clean, jittered
+
+    clean, jittered = jax.jit(every_scene)(jax.random.split(jax.random.key(3), 64))
+    for n, (starts, goals) in zip(sizes, clean, strict=True):
+        assert scenarios.scenario_arena(name, n)[0] == n
+        half = scenarios.scenario_arena(name, n)[1]
+        assert starts.shape == goals.shape == (n, 2)
+        envs.validate_params(EnvParams(num_robots=n, arena_half_size=half))  # the world fits it
+        for x in (starts, goals):
+            x = np.asarray(x, np.float64)
+            assert half - np.abs(x).max() >= scenarios.WALL_MARGIN - 1e-6, (name, n)
+            assert min_pair_distance(x) >= 0.3, (name, n)
+            gap = np.maximum(np.abs(x[:, None] - x[None]) - 2 * j, 0.0)
+            worst = np.sqrt((gap**2).sum(-1)) + np.diag(np.full(n, np.inf))
+            assert worst.min() >= 0.3 - 1e-6, (name, n, worst.min())
+    for n, (js, jg) in zip(jittered_sizes, jittered, strict=True):
+        half = scenarios.scenario_arena(name, n)[1]
+        for x in (js, jg):
+            assert np.abs(np.asarray(x)).max() <= half, (name, n)
+            assert min_pair_distance(x).min() >= 0.3, (name, n)
+        envs.validate_scene(js[0], jg[0], EnvParams(num_robots=n, arena_half_size=half), half)
+
+
+def test_fixed_scene_jitter_is_deterministic_bounded_and_key_dependent():
+    s0, g0 = scenarios.one_sided(None, 9)
+    sa, ga = scenarios.one_sided(jax.random.key(1), 9, jitter=0.02)
+    sb, gb = scenarios.one_sided(jax.random.key(1), 9, jitter=0.02)
+    sc, _ = scenarios.one_sided(jax.random.key(2), 9, jitter=0.02)
+    assert_trees_equal((sa, ga), (sb, gb))
     assert not np.allclose(sa, sc)
-    assert np.abs(np.asarray(sa) - np.asarray(s0)).max() <= 0.02 + 1e-6
-    assert np.abs(np.asarray(ga) - np.asarray(g0)).max() <= 0.02 + 1e-6
+    assert 0 < np.abs(np.asarray(sa) - np.asarray(s0)).max() <= 0.02 + 1e-6
+    assert 0 < np.abs(np.asarray(ga) - np.asarray(g0)).max() <= 0.02 + 1e-6
+    # no key or no jitter: the clean scene
+    assert_trees_equal(scenarios.one_sided(jax.random.key(1), 9), (s0, g0))
 
 
-def test_circle_swap_is_antipodal_and_crossing_paths_cross():
+def test_scene_geometry_circle_bilateral_one_sided_crossing():
     s, g = scenarios.circle_swap(None, num_robots=5, radius=0.7)
     np.testing.assert_allclose(g, -s, atol=1e-6)
     np.testing.assert_allclose(np.linalg.norm(s, axis=1), 0.7, atol=1e-6)
+    s, _ = scenarios.circle_swap(None, 24)  # neighbours CIRCLE_SPACING apart on a larger circle
+    np.testing.assert_allclose(np.linalg.norm(s[1] - s[0]), scenarios.CIRCLE_SPACING, atol=1e-5)
     s, g = scenarios.bilateral(None, num_robots=12)
     np.testing.assert_allclose(g[:, 0], -s[:, 0], atol=1e-6)
     np.testing.assert_allclose(g[:, 1], s[:, 1], atol=1e-6)
-    # crossing: every pair of straight paths intersects
+    assert (np.asarray(s)[:6, 0] < 0).all() and (np.asarray(s)[6:, 0] > 0).all()
+    s, g = scenarios.one_sided(None, 6)  # left columns to the mirrored grid, reversed
+    assert (np.asarray(s)[:, 0] < 0).all() and (np.asarray(g)[:, 0] > 0).all()
+    np.testing.assert_allclose(np.asarray(g), np.asarray(s)[::-1] * [-1, 1], atol=1e-6)
+    # arenas at the documented densities
+    assert scenarios.scenario_arena("one_sided", 24)[1] == pytest.approx(2.0)
+    assert scenarios.scenario_arena("bilateral", 12)[1] == pytest.approx(math.sqrt(6) / 2)
+    assert scenarios.scenario_arena("one_sided", 6)[1] == 1.0
+
+    def crosses(s, g, i, j):
+        m = np.stack([g[i] - s[i], -(g[j] - s[j])], axis=1)
+        t = np.linalg.solve(m, s[j] - s[i])
+        return bool(np.all((t > 0) & (t < 1)))
+
     s, g = (np.asarray(a, np.float64) for a in scenarios.crossing())
-    for i in range(3):
-        for j in range(i + 1, 3):
-            m = np.stack([g[i] - s[i], -(g[j] - s[j])], axis=1)
-            t = np.linalg.solve(m, s[j] - s[i])
-            assert np.all((t > 0) & (t < 1)), (i, j)
+    assert all(crosses(s, g, i, j) for i in range(3) for j in range(i + 1, 3))
+    s, g = (np.asarray(a, np.float64) for a in scenarios.one_sided(None, 4))
+    assert all(crosses(s, g, i, j) for i in range(4) for j in range(i + 1, 4))
 
 
-@pytest.mark.parametrize("n", [3, 6, 12])
-def test_random_scenario_separated_over_many_keys(n):
-    starts, goals = J_RANDOM(KEYS, n, 1.0, 0.3)
-    assert starts.shape == goals.shape == (NKEYS, n, 2)
+@pytest.mark.parametrize("n", [2, 3, 12, 24])
+def test_random_scenes_separated_at_the_highest_accepted_density(n):
+    """At the smallest arena ``validate_params`` accepts (the placement capacity), every scene
+    is inside the arena, separated, and every key gives a different scene."""
+    half = smallest_accepted_half(n)
+    envs.validate_params(EnvParams(num_robots=n, arena_half_size=half))
+    starts, goals = random_scenes(n, half)
     for a in (starts, goals):
-        assert np.abs(np.asarray(a)).max() <= 1.0
+        assert a.shape == (NKEYS, n, 2)
+        assert np.abs(np.asarray(a)).max() <= half
         assert min_pair_distance(a).min() >= 0.3
-    # every key gives a different scene
     assert len(np.unique(np.asarray(starts).reshape(NKEYS, -1), axis=0)) == NKEYS
+    assert not np.allclose(starts, goals)
 
 
-@pytest.mark.parametrize("n, half", [(12, 0.8), (3, 0.3)])
-def test_reset_separates_robots_whenever_params_are_accepted(n, half):
-    """If ``validate_params`` accepts a team in an arena, ``reset`` must keep robots apart.
+def test_random_scenes_are_uniform_and_deterministic():
+    """Default arena, 3 robots: the coordinates of every robot fill the arena evenly (8 bins,
+    each within 12 % of its share, about 4 standard deviations) with a mean near 0."""
+    starts, goals = random_scenes(3, 1.0)
+    x = np.concatenate([np.asarray(starts).ravel(), np.asarray(goals).ravel()])
+    counts = np.histogram(x, bins=8, range=(-1, 1))[0]
+    np.testing.assert_allclose(counts, len(x) / 8, rtol=0.12)
+    assert abs(x.mean()) < 0.03
+    assert_trees_equal((starts, goals), random_scenes(3, 1.0))
 
-    ``reset`` draws ``scenarios.random(key, num_robots, arena_half_size, safe_distance)``.
-    """
-    p = EnvParams(num_robots=n, arena_half_size=half)
-    try:
-        envs.validate_params(p)
-    except ValueError:
-        return  # rejected up front: the contract holds
-    starts, goals = J_RANDOM(KEYS, n, half, p.safe_distance)
-    bad = (min_pair_distance(starts) < p.safe_distance) | (
-        min_pair_distance(goals) < p.safe_distance
+
+def test_random_partial_team_separates_only_the_active_robots():
+    active = np.array([1, 1, 1, 0, 0, 0, 0, 0], bool)
+    half = smallest_accepted_half(3)  # sized for the 3 active robots, not the 8 slots
+    starts, goals = random_scenes(8, half, active=active)
+    for a in (starts, goals):
+        assert min_pair_distance(a, active).min() >= 0.3
+        assert np.abs(np.asarray(a)).max() <= half
+    # the unconstrained slots are not separated: the 8 slots would not fit this arena
+    assert min_pair_distance(starts).min() < 0.3
+
+
+@pytest.mark.parametrize("n", [3, 24])
+def test_random_fallback_unneeded_at_accepted_densities_and_separates_when_reached(n, monkeypatch):
+    """At the highest accepted density the parallel rejection always succeeds within its
+    default draws (a fallback that marks its scenes, 1000 m away, never shows); cut to one draw
+    per robot (``max_tries=1``), the grid fallback takes over most scenes and separates them."""
+    half = smallest_accepted_half(n)
+    grid = scenarios._grid_fallback
+    monkeypatch.setattr(scenarios, "_grid_fallback", lambda *args: grid(*args) + 1000.0)
+    draw = lambda max_tries: np.asarray(
+        jax.jit(jax.vmap(lambda k: scenarios.random(k, n, half, 0.3, max_tries)))(KEYS[:200])
     )
-    assert not bad.any(), (
-        f"{bad.mean():.1%} of {NKEYS} scenes have robots closer than safe_distance"
-    )
+    assert np.abs(draw(None)).max() <= half
+    cut = draw(1)  # [2, 200, n, 2] starts, goals
+    fell_back = (cut > 500).all(axis=(2, 3))
+    assert fell_back.mean() > 0.5 and ((cut > 500).any(axis=(2, 3)) == fell_back).all()
+    cut = np.where(fell_back[..., None, None], cut - 1000.0, cut)
+    for a in cut:
+        assert min_pair_distance(a).min() >= 0.3
+        assert np.abs(a).max() <= half + 1e-4
 
 
-def test_unknown_scenario_lists_valid_names():
+def test_random_bad_arguments_name_the_argument():
+    with pytest.raises(ValueError, match="num_robots"):
+        scenarios.random(KEY, 0)
+    with pytest.raises(ValueError, match="max_tries"):
+        scenarios.random(KEY, 3, max_tries=0)
+    with pytest.raises(ValueError, match=r"active must have shape \[num_robots=3\]"):
+        scenarios.random(KEY, 3, active=jnp.ones(4, bool))
+
+
+def test_unknown_scenario_and_bad_sizes_are_refused():
     with pytest.raises(ValueError, match="unknown scenario 'nope'") as err:
         scenarios.get("nope")
     for name in ("random", "crossing", "one_sided", "bilateral", "circle_swap"):
@@ -331,11 +495,74 @@ def test_unknown_scenario_lists_valid_names():
         scenarios.scenario_arena("nope")
     with pytest.raises(ValueError, match="num_robots"):
         scenarios.bilateral(None, num_robots=5)
+    with pytest.raises(ValueError, match="crossing is a 3-robot scene"):
+        scenarios.scenario_arena("crossing", 4)
+
+
+# ------------------------------------------------------------------ reset: teams and arenas
+def test_reset_draws_every_team_size_and_arenas_at_the_density_formula():
+    p = P_PADDED  # teams of 2 to 5 in 5 slots, 1 to 3 robots/m^2
+    obs, st = J_VRESET(KEYS, p)
+    n = np.asarray(st.active).sum(axis=1)
+    np.testing.assert_array_equal(np.asarray(st.active), np.arange(5) < n[:, None])  # prefix
+    counts = np.bincount(n, minlength=6)
+    assert counts[:2].sum() == 0 and (counts[2:] > 90).all(), counts  # 125 expected each
+    h = np.asarray(st.arena, np.float64)
+    density = n / (2 * h) ** 2  # h = sqrt(n / density) / 2
+    assert (density >= 1.0 - 1e-4).all() and (density <= 3.0 + 1e-4).all()
+    assert density.min() < 1.05 and density.max() > 2.95 and abs(density.mean() - 2.0) < 0.1
+    act = np.asarray(st.active)
+    for field in (st.pos, st.goal):
+        x = np.asarray(field)
+        assert (np.abs(x) <= h[:, None, None] + 1e-6)[act].all()
+        assert min_pair_distance(x, act).min() >= p.safe_distance
+    assert not np.asarray(st.vel).any() and not np.asarray(st.time).any()
+    assert not np.asarray(obs)[~act].any() and np.asarray(obs)[act].any()
+    # a team-size range in the fixed arena: every size, always the same arena
+    _, sf = J_VRESET(KEYS, p.replace(density_min=0.0, density_max=0.0, arena_half_size=0.9))
+    assert set(np.asarray(sf.active).sum(axis=1)) == {2, 3, 4, 5}
+    np.testing.assert_allclose(np.asarray(sf.arena), 0.9)
+
+
+@pytest.mark.parametrize(
+    "kwargs, accepted",
+    [
+        (dict(num_robots=12, arena_half_size=0.8), True),  # bilateral's old arena
+        (dict(num_robots=3, arena_half_size=smallest_accepted_half(3)), True),
+        (dict(num_robots=3, arena_half_size=0.3), False),
+        (dict(num_robots=14, arena_half_size=0.8), False),
+        (dict(density_min=CAP / 2, density_max=CAP), True),
+        (dict(density_min=1.0, density_max=CAP * 1.01), False),
+    ],
+    ids=["12_in_0.8", "3_at_capacity", "3_in_0.3", "14_in_0.8", "density", "too_dense"],
+)
+def test_reset_separates_robots_whenever_params_are_accepted(kwargs, accepted):
+    """``validate_params`` either refuses a team and arena up front, naming the field, or every
+    scene ``reset`` draws keeps the robots ``safe_distance`` apart: in a fixed arena
+    ``scenarios.random(key, num_robots, arena_half_size, safe_distance)``, with a density range
+    (``P_PADDED``'s teams) ``reset`` itself."""
+    p = P_PADDED.replace(**kwargs) if "density_max" in kwargs else EnvParams(**kwargs)
+    if not accepted:
+        with pytest.raises(ValueError, match=r"EnvParams(\.density_max|: arena_half_size)"):
+            envs.validate_params(p)
+        return
+    envs.validate_params(p)
+    if "density_max" in kwargs:
+        _, st = J_VRESET(KEYS, p)
+        scenes, act, half = (st.pos, st.goal), np.asarray(st.active), np.asarray(st.arena)
+    else:
+        scenes = random_scenes(p.num_robots, p.arena_half_size)
+        act, half = None, np.full(NKEYS, p.arena_half_size)
+    for x in scenes:
+        assert min_pair_distance(x, act).min() >= p.safe_distance
+        assert (np.abs(np.asarray(x)) <= half[:, None, None] + 1e-6).all()
 
 
 # ------------------------------------------------------------------ jit, vmap, determinism
+
+
 def _rollout(seed, params, state, steps, batched):
-    """``steps`` jitted, vmapped steps with random actions (5% NaN); stacked outputs."""
+    """``steps`` jitted, batched steps with random actions (5% NaN); stacked outputs."""
     num_envs, n = state.pos.shape[:2]
     rng = np.random.default_rng(seed)
     key = jax.random.key(seed)
@@ -350,76 +577,80 @@ def _rollout(seed, params, state, steps, batched):
         else:
             out = J_VSTEP(jax.random.split(ks, num_envs), state, action, params)
         obs, state, reward, term, trunc, info = out
-        outs.append((obs, reward, term, trunc, info, state.pos))
+        before = info["final_state"]  # the state the step acted on (before any reset)
+        outs.append((obs, reward, term, trunc, info, state.pos, state.active, before.active))
     return jax.tree.map(lambda *x: np.stack(x), *outs)
 
 
 @pytest.mark.parametrize("batched", [False, True], ids=["vmap_step", "step_batch"])
 def test_shapes_and_finiteness_under_jit_and_vmap(batched):
-    p = EnvParams(episode_length=20)
+    p = P_PADDED
     b, t, n, d = B, 45, p.num_robots, obs_dim(p)
     _, st = J_RESET_BATCH(KEY, p, b)
-    obs, reward, term, trunc, info, pos = _rollout(0, p, st, t, batched)
+    obs, reward, term, trunc, info, pos, active, acted = _rollout(0, p, st, t, batched)
+    arena = np.asarray(info["final_state"].arena)
     assert obs.shape == (t, b, n, d) and obs.dtype == jnp.float32
     assert reward.shape == (t, b, n) and reward.dtype == jnp.float32
     assert term.shape == trunc.shape == (t, b) and term.dtype == trunc.dtype == jnp.bool_
     for name in ("reached", "collisions", "invalid_action"):
         assert info[name].shape == (t, b, n) and info[name].dtype == jnp.bool_, name
-    assert info["min_distance"].shape == (t, b)
+    assert info["min_distance"].shape == info["collision_pairs"].shape == (t, b)
+    assert info["goal_distance"].shape == (t, b, n)
     assert info["final_obs"].shape == (t, b, n, d)
-    for a in (obs, reward, info["min_distance"], info["final_obs"], pos):
+    for a in (obs, reward, info["final_obs"], info["goal_distance"], pos):
         assert np.isfinite(np.asarray(a)).all()
     assert np.asarray(info["invalid_action"]).any()  # NaN actions were injected and flagged
-    assert np.abs(np.asarray(pos)).max() <= p.arena_half_size
+    assert not np.asarray(info["invalid_action"])[~acted].any()
+    final_pos = np.asarray(info["final_state"].pos)
+    assert (np.abs(final_pos) <= arena[..., None, None] + 1e-6)[acted].all()
+    # inactive slots: zero observation rows, rewards and flags
+    assert not obs[~active].any() and not reward[~acted].any()
+    assert not np.asarray(info["reached"])[~acted].any()
+    assert len(np.unique(active.sum(-1))) > 1  # several team sizes in play
     # time-limit truncation at steps 20 and 40, every world
-    np.testing.assert_array_equal(
-        np.asarray(trunc).all(axis=1), np.isin(np.arange(1, t + 1), [20, 40])
-    )
-    assert not np.asarray(trunc)[~np.isin(np.arange(1, t + 1), [20, 40])].any()
-    assert not np.asarray(term).any()
+    ends = np.isin(np.arange(1, t + 1), [20, 40])
+    np.testing.assert_array_equal(np.asarray(trunc).all(axis=1), ends)
+    assert not np.asarray(trunc)[~ends].any() and not np.asarray(term).any()
 
 
 def test_same_key_same_rollout_different_keys_different_scenes():
-    p = EnvParams(episode_length=10)
+    p = P_PADDED
     _, st = J_RESET_BATCH(KEY, p, B)
     _, st1 = J_RESET_BATCH(jax.random.key(1), p, B)
-    a = _rollout(0, p, st, 30, True)
-    b = _rollout(0, p, st, 30, True)
-    c = _rollout(1, p, st1, 30, True)
-    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
-        np.testing.assert_array_equal(x, y)
-    assert not np.allclose(a[-1], c[-1])
-    # reset: same key same scene, different keys different scenes
+    for batched in (True, False):
+        a = _rollout(0, p, st, 22, batched)
+        b = _rollout(0, p, st, 22, batched)
+        c = _rollout(1, p, st1, 22, batched)
+        assert_trees_equal(a, b)
+        assert not np.allclose(a[5], c[5])  # positions differ
+    # reset: same key same scene (team, arena, positions), different keys different scenes
     _, s1 = J_RESET(KEY, p)
     _, s2 = J_RESET(KEY, p)
+    assert_trees_equal(s1, s2)
     _, s3 = J_RESET(jax.random.key(1), p)
-    np.testing.assert_array_equal(s1.pos, s2.pos)
-    np.testing.assert_array_equal(s1.goal, s2.goal)
     assert not np.allclose(s1.pos, s3.pos) and not np.allclose(s1.goal, s3.goal)
-    _, sb = J_RESET_BATCH(KEY, p, B)
-    assert len(np.unique(np.asarray(sb.pos).reshape(B, -1), axis=0)) == B
-    # the random scenario itself (all 1000 scenes distinct: test_random_scenario_separated...)
-    x1, _ = J_RANDOM(KEYS, 3, 1.0, 0.3)
-    x2, _ = J_RANDOM(KEYS, 3, 1.0, 0.3)
-    np.testing.assert_array_equal(x1, x2)
+    _, sb = J_VRESET(KEYS, p)
+    assert len(np.unique(np.asarray(sb.pos).reshape(NKEYS, -1), axis=0)) == NKEYS
+    assert len(np.unique(np.asarray(sb.arena))) > 0.95 * NKEYS  # team size and density
 
 
 # ------------------------------------------------------------------ dynamics and reward
 def _scene_reward_cases():
-    """Four robots, all at rest: 0 sits on its goal with 1 colliding with it (case order: goal
-    wins over collision), 2 is inside 1's safety margin only, 3 is far away (progress)."""
-    pos = [[0.0, 0.0], [0.2, 0.0], [0.2, 0.42], [-0.8, -0.8]]
-    goal = [[0.0, 0.0], [0.9, 0.9], [0.2, -0.9], [0.8, -0.8]]
-    return pos, goal
+    """Five slots, all at rest: 0 sits on its goal with 1 colliding with it (case order: goal
+    wins over collision), 2 is inside 1's safety margin only, 3 is far away (progress), and
+    inactive slot 4 sits right on top of 3 (it must change nothing)."""
+    pos = [[0.0, 0.0], [0.2, 0.0], [0.2, 0.42], [-0.8, -0.8], [-0.8, -0.75]]
+    goal = [[0.0, 0.0], [0.9, 0.9], [0.2, -0.9], [0.8, -0.8], [-0.8, -0.75]]
+    return pos, goal, [True, True, True, True, False]
 
 
 def _check_rollout(p, state, policy, steps, key, counts, use_step=True):
     """Steps the JAX world and the NumPy reference side by side, feeding the JAX state back."""
-    n = p.num_robots
-    for t in range(steps):
+    for _ in range(steps):
         key, ka, ks = jax.random.split(key, 3)
-        action = policy(t, np.asarray(state.pos), np.asarray(state.goal), ka)
-        ref = ref_step(state.pos, state.vel, state.goal, action, p)
+        action = policy(np.asarray(state.pos), np.asarray(state.goal), ka)
+        act = np.asarray(state.active)
+        ref = ref_step(state.pos, state.vel, state.goal, action, act, state.arena, p)
         fn = J_STEP if use_step else J_STEP_ENV
         obs, new, reward, term, trunc, info = fn(ks, state, jnp.asarray(action, jnp.float32), p)
         done = bool(term) or bool(trunc)
@@ -427,20 +658,29 @@ def _check_rollout(p, state, policy, steps, key, counts, use_step=True):
         final_obs = info["final_obs"] if use_step else obs
         assert int(after.time) == int(state.time) + 1
 
-        ok = ~ref["wall_ambiguous"]
+        ok = act & ~ref["wall_ambiguous"]
         np.testing.assert_allclose(np.asarray(after.pos)[ok], ref["pos"][ok], atol=1e-5)
         np.testing.assert_allclose(np.asarray(after.vel)[ok], ref["vel"][ok], atol=1e-5)
-        np.testing.assert_array_equal(np.asarray(after.goal), np.asarray(state.goal))
+        assert_trees_equal((after.goal, after.active, after.arena), (state.goal, act, state.arena))
         sure = ~ref["ambiguous"]
         np.testing.assert_allclose(np.asarray(reward)[sure], ref["reward"][sure], atol=2e-5)
-        np.testing.assert_array_equal(np.asarray(info["reached"])[sure], ref["reached"][sure])
-        np.testing.assert_array_equal(np.asarray(info["collisions"])[sure], ref["collisions"][sure])
+        for name in ("reached", "collisions"):
+            np.testing.assert_array_equal(np.asarray(info[name])[sure], ref[name][sure])
         np.testing.assert_array_equal(np.asarray(info["invalid_action"]), ref["invalid"])
-        if n > 1:
-            np.testing.assert_allclose(float(info["min_distance"]), ref["min_distance"], atol=1e-5)
-        # observation of the new state (before any reset)
-        want, tie = ref_obs(after.pos, after.vel, after.goal, p)
-        np.testing.assert_allclose(np.asarray(final_obs)[~tie], want[~tie], atol=1e-5)
+        np.testing.assert_allclose(info["goal_distance"], ref["goal_distance"], atol=1e-5)
+        np.testing.assert_allclose(float(info["min_distance"]), ref["min_distance"], atol=1e-5)
+        if not ref["ambiguous_pairs"]:
+            assert int(info["collision_pairs"]) == ref["collision_pairs"]
+        # observation and global state of the new state (before any reset); a wall hit too
+        # close to call changes a velocity, and so the observations of everyone near it
+        if not ref["wall_ambiguous"].any():
+            want, tie = ref_obs(ref["pos"], ref["vel"], after.goal, act, after.arena, p)
+            np.testing.assert_allclose(np.asarray(final_obs)[~tie], want[~tie], atol=1e-5)
+        np.testing.assert_allclose(
+            ENV.global_state(after, p),
+            ref_global_state(np.nan_to_num(ref["pos"]), ref["vel"], after.goal, act, p),
+            atol=1e-5,
+        )
         assert bool(trunc) == (int(after.time) >= p.episode_length)
         assert not bool(term)
 
@@ -450,6 +690,7 @@ def _check_rollout(p, state, policy, steps, key, counts, use_step=True):
         counts["speed"] += int(ref["speed_capped"].sum())
         counts["invalid"] += int(ref["invalid"].sum())
         counts["resets"] += int(done)
+        counts["inactive"] += int((~act).sum())
         if use_step and done:
             assert int(new.time) == 0 and not np.asarray(new.vel).any()
             np.testing.assert_allclose(obs, J_OBS(new, p), atol=1e-6)
@@ -457,44 +698,45 @@ def _check_rollout(p, state, policy, steps, key, counts, use_step=True):
     return state
 
 
+def _random_policy(pos, goal, key):
+    k1, k2 = jax.random.split(key)
+    a = np.array(jax.random.uniform(k1, pos.shape, minval=-2.5, maxval=2.5))
+    bad = np.asarray(jax.random.uniform(k2, (pos.shape[0],))) < 0.08
+    a[bad] = [np.nan, 0.3]
+    return a
+
+
 def test_dynamics_and_reward_match_numpy_reference():
-    counts = {"case": [0, 0, 0, 0], "wall": 0, "speed": 0, "invalid": 0, "resets": 0}
+    counts = collections.defaultdict(int, case=[0, 0, 0, 0])
 
-    def random_policy(t, pos, goal, key):
-        a = np.array(jax.random.uniform(key, pos.shape, minval=-2.5, maxval=2.5))
-        if t % 7 == 3:
-            a[t % len(a)] = [np.nan, 0.3] if t % 2 else [np.inf, -np.inf]
-        return a
+    def seek_policy(pos, goal, key):
+        return 4.0 * (goal - pos) + np.asarray(jax.random.normal(key, pos.shape)) * 0.3
 
-    def seek_policy(t, pos, goal, key):
-        noise = np.asarray(jax.random.normal(key, pos.shape)) * 0.3
-        return 4.0 * (goal - pos) + noise
-
-    # 1. random scenes, random actions, three episodes with auto-reset (default params)
-    p = EnvParams(episode_length=30)
+    # All in P_PADDED's five slots (past its 20-step time limit, step_env just keeps going).
+    # 1. random padded teams in per-episode arenas, random actions, three episodes (auto-reset)
+    p = P_PADDED
     _, st = J_RESET(jax.random.key(11), p)
-    _check_rollout(p, st, random_policy, 90, jax.random.key(12), counts)
-    assert counts["resets"] == 3
+    _check_rollout(p, st, _random_policy, 60, jax.random.key(12), counts)
+    assert counts["resets"] == 3 and counts["inactive"] > 0
 
-    # 2. crowded swap: six robots drive through each other, collide, then reach their goals
-    p6 = EnvParams(num_robots=6, episode_length=200)
-    s, g = scenarios.circle_swap(jax.random.key(3), num_robots=6, radius=0.55, jitter=0.03)
-    _check_rollout(p6, make_state(s, g), seek_policy, 60, jax.random.key(13), counts, False)
+    # 2. crowded swap: five robots drive through each other, collide, then reach their goals
+    s, g = scenarios.circle_swap(jax.random.key(3), num_robots=5, radius=0.5, jitter=0.03)
+    _check_rollout(p, make_state(s, g), seek_policy, 60, jax.random.key(13), counts, False)
 
-    # 3. walls: every robot pushes outwards (and into a corner) at full thrust
-    pw = EnvParams(episode_length=200)
-    s = [[0.93, 0.0], [-0.9, 0.93], [0.2, -0.94]]
-    g = [[0.0, 0.5], [0.5, 0.0], [-0.5, 0.0]]
-    push = np.array([[1.0, 0.2], [-1.0, 1.0], [0.3, -1.0]]) * 2.0
+    # 3. walls of a 0.7 m arena: every robot pushes outwards (and into a corner) at full thrust
+    s = [[0.63, 0.0], [-0.6, 0.63], [0.2, -0.64], [0.0, 0.0], [0.5, 0.5]]
+    g = [[0.0, 0.5], [0.5, 0.0], [-0.5, 0.0], [0.0, 0.0], [0.0, 0.0]]
+    push = np.array([[1.0, 0.2], [-1.0, 1.0], [0.3, -1.0], [1.0, 1.0], [-1.0, 1.0]]) * 2.0
+    st = make_state(s, g, active=[True, True, True, False, True], arena=0.7)
+    steps = iter(range(10**6))
 
-    def wall_policy(t, pos, goal, key):
-        return push if t < 12 else random_policy(t, pos, goal, key)
+    def wall_policy(pos, goal, key):
+        return push if next(steps) < 12 else _random_policy(pos, goal, key)
 
-    _check_rollout(pw, make_state(s, g), wall_policy, 25, jax.random.key(14), counts, False)
+    _check_rollout(p, st, wall_policy, 25, jax.random.key(14), counts, False)
 
-    # 4. every reward case at once, under non-default parameters
-    pc = EnvParams(
-        num_robots=4,
+    # 4. every reward case at once, under non-default parameters, with an inactive slot
+    pc = P_PADDED.replace(
         dt=0.05,
         damping=0.1,
         max_accel=2.0,
@@ -507,34 +749,42 @@ def test_dynamics_and_reward_match_numpy_reference():
         margin_penalty=-0.3,
         margin_slope=0.1,
         progress_scale=1.5,
-        episode_length=200,
     )
-    pos, goal = _scene_reward_cases()
-    ref = ref_step(pos, np.zeros((4, 2)), goal, np.zeros((4, 2)), pc)
-    assert list(ref["case"]) == [GOAL, COLLISION, MARGIN, PROGRESS]
-    _, _, reward, *_ = J_STEP_ENV(KEY, make_state(pos, goal), jnp.zeros((4, 2)), pc)
+    pos, goal, active = _scene_reward_cases()
+    ref = ref_step(pos, np.zeros((5, 2)), goal, np.zeros((5, 2)), active, 1.1, pc)
+    assert list(ref["case"]) == [GOAL, COLLISION, MARGIN, PROGRESS, -1]
+    st = make_state(pos, goal, active=active, arena=1.1)
+    _, _, reward, *_ = J_STEP_ENV(KEY, st, jnp.zeros((5, 2)), pc)
     d_margin = 0.42 - pc.safe_distance
-    np.testing.assert_allclose(
-        reward, [2.0, -0.5, -0.3 + 0.1 * d_margin, 0.0], atol=1e-5
-    )  # robot 3 at rest: no progress
-    thrust = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [1.0, 1.0]]) * 2.0
+    np.testing.assert_allclose(reward, [2.0, -0.5, -0.3 + 0.1 * d_margin, 0.0, 0.0], atol=1e-5)
+    thrust = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [1.0, 1.0], [1.0, 1.0]]) * 2.0
+    steps = iter(range(10**6))
 
-    def thrust_policy(t, pos, goal, key):  # full thrust: reaches the speed cap
-        return thrust if t < 12 else random_policy(t, pos, goal, key)
+    def thrust_policy(pos, goal, key):  # full thrust: reaches the speed cap
+        return thrust if next(steps) < 12 else _random_policy(pos, goal, key)
 
-    _check_rollout(pc, make_state(pos, goal), thrust_policy, 40, jax.random.key(15), counts, False)
+    _check_rollout(pc, st, thrust_policy, 40, jax.random.key(15), counts, False)
 
     assert min(counts["case"]) >= 3, counts
     assert counts["wall"] >= 5 and counts["speed"] >= 5 and counts["invalid"] >= 5, counts
 
 
+def _pair(pos, goal, vel=None) -> EnvState:
+    """Two robots in the default three slots; the third, inactive, sits on top of robot 0."""
+    vel = np.zeros((2, 2)) if vel is None else vel
+    pad = lambda a: np.concatenate([np.asarray(a, float), np.asarray(a, float)[:1]])
+    return make_state(pad(pos), pad(goal), pad(vel), active=[True, True, False])
+
+
 def test_reward_cases_one_by_one():
     """Each case of Eq. (13) with hand-computed values, default parameters, robots at rest."""
-    p = EnvParams(num_robots=2)
-    zero = jnp.zeros((2, 2))
+    p = EnvParams()
+    zero = jnp.zeros((3, 2))
 
     def rew(pos, goal, vel=None):
-        return np.asarray(J_STEP_ENV(KEY, make_state(pos, goal, vel), zero, p)[2])
+        r = np.asarray(J_STEP_ENV(KEY, _pair(pos, goal, vel), zero, p)[2])
+        assert r[2] == 0.0  # the inactive slot
+        return r[:2]
 
     far_goal = [[0.9, 0.9], [-0.9, -0.9]]
     # collision: 0.25 apart -> -0.35 for both
@@ -548,127 +798,203 @@ def test_reward_cases_one_by_one():
     r = rew([[-0.5, 0.0], [0.5, 0.5]], [[0.5, 0.0], [0.5, -0.5]], vel)
     step = 0.75 * 0.5 * 0.1  # (1 - damping) v dt
     np.testing.assert_allclose(r, [step, 0.0], atol=1e-6)
-    # collision is evaluated on the new state: approaching robots that end up 0.29 apart
+    # collision is evaluated on the new state: approaching robots that end up 0.275 apart
     vel = [[0.2, 0.0], [-0.2, 0.0]]
-    r = rew([[-0.1525, 0.0], [0.1525, 0.0]], far_goal, vel)  # new gap 0.305 - 2*0.015 = 0.275
+    r = rew([[-0.1525, 0.0], [0.1525, 0.0]], far_goal, vel)
     np.testing.assert_allclose(r, [-0.35, -0.35], atol=1e-6)
 
 
 def test_collision_first_case_order():
     """With goal_first=False a robot on its goal that is hit pays the collision penalty."""
-    p = EnvParams(
-        num_robots=2,
-        goal_first=False,
-        collision_penalty=-2.0,
-        margin_penalty=-0.2,
-        margin_slope=1.0,
-    )
-    state = make_state([[0, 0], [0.25, 0]], [[0.05, 0], [0.9, 0.9]])
-    r = np.asarray(J_STEP_ENV(KEY, state, jnp.zeros((2, 2)), p)[2])
-    np.testing.assert_allclose(r, [-2.0, -2.0], atol=1e-6)
-    state = make_state([[0, 0], [0.38, 0]], [[0.05, 0], [0.9, 0.9]])  # on goal, in the margin
-    r = np.asarray(J_STEP_ENV(KEY, state, jnp.zeros((2, 2)), p)[2])
-    np.testing.assert_allclose(r, [1.0, -0.2 + 0.08], atol=1e-6)
+    p = EnvParams(goal_first=False, collision_penalty=-2.0, margin_penalty=-0.2, margin_slope=1.0)
+    state = _pair([[0, 0], [0.25, 0]], [[0.05, 0], [0.9, 0.9]])
+    r = np.asarray(J_STEP_ENV(KEY, state, jnp.zeros((3, 2)), p)[2])
+    np.testing.assert_allclose(r, [-2.0, -2.0, 0.0], atol=1e-6)
+    state = _pair([[0, 0], [0.38, 0]], [[0.05, 0], [0.9, 0.9]])  # on goal, in the margin
+    r = np.asarray(J_STEP_ENV(KEY, state, jnp.zeros((3, 2)), p)[2])
+    np.testing.assert_allclose(r, [1.0, -0.2 + 0.08, 0.0], atol=1e-6)
+    # the reference agrees, in both orders
+    pos, goal = [[0, 0], [0.25, 0], [0, 0]], [[0.05, 0], [0.9, 0.9], [0.05, 0]]
+    for goal_first in (True, False):
+        q = p.replace(goal_first=goal_first)
+        want = ref_step(pos, np.zeros((3, 2)), goal, np.zeros((3, 2)), [1, 1, 0], 1.0, q)
+        got = J_STEP_ENV(KEY, _pair(pos[:2], goal[:2]), jnp.zeros((3, 2)), q)[2]
+        np.testing.assert_allclose(got, want["reward"], atol=1e-6)
+        assert list(want["case"]) == [GOAL if goal_first else COLLISION, COLLISION, -1]
+
+
+# ------------------------------------------------------------------ padding invariance
+@pytest.mark.parametrize("mode", ["relative", "paper"])
+def test_padding_invariance_3_robots_in_8_slots(mode):
+    """A 3-robot world inside 8 slots steps exactly like the 3-robot world (dynamics,
+    observations, rewards, info, global state), over a rollout with random actions, whatever the
+    inactive slots hold (random or non-finite positions, velocities, goals and actions); the
+    inactive slots' observations, rewards and flags are zero."""
+    base = dict(obs_mode=mode, sensing_radius=0.8)
+    if mode == "paper":
+        base.update(index_slots=3, observe_neighbor_velocity=False)
+    p3, p8 = EnvParams(num_robots=3, **base), EnvParams(num_robots=8, **base)
+    s, g = scenarios.crossing(jax.random.key(5), jitter=0.05)
+    _, st3 = ENV.reset_to(s, g, p3)
+    rng = np.random.default_rng(0)
+    fills = {
+        "random": lambda shape: rng.uniform(-3, 3, shape),
+        "non-finite": lambda shape: np.where(rng.random(shape) < 0.5, np.nan, np.inf),
+    }
+    active = np.arange(8) < 3
+    for fill in fills.values():
+        pad = lambda a, f=fill: np.concatenate([np.asarray(a), f((5, 2))]).astype(np.float32)
+        st8 = make_state(pad(s), pad(g), vel=pad(np.zeros((3, 2))), active=active)
+        a3, a8 = st3, st8
+        key = jax.random.key(1)
+        for _ in range(40):
+            key, ka = jax.random.split(key)
+            act = np.asarray(jax.random.uniform(ka, (3, 2), minval=-1.5, maxval=1.5))
+            o3, a3, r3, te3, tr3, i3 = J_STEP_ENV(KEY, a3, jnp.asarray(act), p3)
+            o8, a8, r8, te8, tr8, i8 = J_STEP_ENV(KEY, a8, jnp.asarray(pad(act)), p8)
+            np.testing.assert_allclose(a8.pos[:3], a3.pos, atol=1e-6)
+            np.testing.assert_allclose(a8.vel[:3], a3.vel, atol=1e-6)
+            np.testing.assert_allclose(o8[:3], o3, atol=1e-6)
+            np.testing.assert_allclose(r8[:3], r3, atol=1e-6)
+            assert not np.asarray(o8)[3:].any() and not np.asarray(r8)[3:].any()
+            assert (bool(te8), bool(tr8)) == (bool(te3), bool(tr3))
+            for name in ("reached", "collisions", "invalid_action", "goal_distance"):
+                np.testing.assert_allclose(i8[name][:3], i3[name], atol=1e-6)
+                assert not np.asarray(i8[name])[3:].any(), name
+            for name in ("collision_pairs", "min_distance"):
+                np.testing.assert_allclose(i8[name], i3[name], atol=1e-6)
+            gs3 = np.asarray(ENV.global_state(a3, p3)).reshape(2, 3, 2)
+            gs8 = np.asarray(ENV.global_state(a8, p8)).reshape(2, 8, 2)
+            np.testing.assert_allclose(gs8[:, :3], gs3, atol=1e-6)
+            assert not gs8[:, 3:].any()
+    assert obs_dim(p3) == obs_dim(p8)
 
 
 # ------------------------------------------------------------------ observation, global state
 OBS_CONFIGS = [
     EnvParams(),
-    EnvParams(num_robots=6, num_neighbors=3, sensing_radius=0.8, observe_neighbor_velocity=True),
+    EnvParams(num_robots=8, min_team_size=1, sensing_radius=0.6, goal_obs_clip=0.5),
     EnvParams(num_robots=6, num_neighbors=2, index_slots=4, global_state_velocities=True),
-    EnvParams(num_robots=2, num_neighbors=3),
+    EnvParams(num_robots=6, obs_mode="paper", index_slots=3, observe_neighbor_velocity=False),
+    EnvParams(num_robots=12, obs_mode="paper", num_neighbors=5, sensing_radius=math.inf),
     EnvParams(num_robots=1, num_neighbors=2),
-    EnvParams(num_robots=12, num_neighbors=0, index_slots=0),
-    EnvParams(num_robots=12, num_neighbors=4, sensing_radius=0.5, safe_distance=0.25),
+    EnvParams(num_robots=5, num_neighbors=0, sensing_radius=0.5),
 ]
 
 
-@pytest.mark.parametrize("p", OBS_CONFIGS, ids=lambda p: f"n{p.num_robots}k{p.num_neighbors}")
-def test_observation_layout_matches_numpy(p):
+@pytest.mark.parametrize(
+    "p", OBS_CONFIGS, ids=lambda p: f"{p.obs_mode}-n{p.num_robots}k{p.num_neighbors}"
+)
+def test_observation_and_global_state_match_numpy(p):
+    """Random states (random active slots, arenas 0.4-2 m, velocities) against the reference;
+    the named slices read what they say; masks are 0/1, masked slots zero, visible first and
+    nearest first; partly empty slots and sensing-radius cut-offs both occur where possible."""
     n, k = p.num_robots, p.num_neighbors
     width = 5 if p.observe_neighbor_velocity else 3
     d = obs_dim(p)
-    assert d == p.index_slots + 6 + k * width + 1
     lay = obs_layout(p)
-    order = ["index", "vel", "pos", "goal_rel", "neighbors", "r_safe"]
+    order = ["index", "vel"] + (
+        ["pos", "goal_rel"] if p.obs_mode == "paper" else ["goal_rel", "walls"]
+    )
+    order += ["neighbors", "r_safe"]
     assert list(lay) == order
     cursor = 0
     for name in order:
         assert lay[name].start == cursor, name
         cursor = lay[name].stop
-    assert cursor == d
+    assert cursor == d == p.index_slots + 2 + (4 if p.obs_mode == "paper" else 6) + k * width + 1
 
-    kp, kv, kg = jax.random.split(jax.random.key(n * 10 + k), 3)
-    b = 32
-    pos = jax.random.uniform(kp, (b, n, 2), minval=-1.0, maxval=1.0)
-    vel = jax.random.uniform(kv, (b, n, 2), minval=-1.0, maxval=1.0)
-    goal = jax.random.uniform(kg, (b, n, 2), minval=-1.0, maxval=1.0)
-    st = EnvState(pos=pos, vel=vel, goal=goal, time=jnp.zeros((b,), jnp.int32))
-    obs = np.asarray(J_VOBS(st, p))
-    gs = np.asarray(jax.vmap(ENV.global_state, (0, None))(st, p))
+    rng = np.random.default_rng(n * 10 + k)
+    b = 40
+    arena = rng.uniform(0.4, 2.0, b)
+    pos = rng.uniform(-1, 1, (b, n, 2)) * arena[:, None, None]
+    vel = rng.uniform(-1, 1, (b, n, 2))
+    goal = rng.uniform(-1, 1, (b, n, 2)) * arena[:, None, None]
+    active = rng.random((b, n)) < 0.7
+    active[:, 0] = True
+    st = jax.vmap(make_state)(pos, goal, vel, np.zeros(b, int), active, arena)
+    obs, gs = (np.asarray(a) for a in J_VIEWS(st, p))
     assert obs.shape == (b, n, d) and gs.shape == (b, ENV.global_state_dim(p))
     compared = 0
     for i in range(b):
-        want, tie = ref_obs(pos[i], vel[i], goal[i], p)
-        np.testing.assert_allclose(obs[i][~tie], want[~tie], atol=1e-6)
+        want, tie = ref_obs(pos[i], vel[i], goal[i], active[i], arena[i], p)
+        np.testing.assert_allclose(obs[i][~tie], want[~tie], atol=1e-5)
         compared += int((~tie).sum())
-        np.testing.assert_allclose(gs[i], ref_global_state(pos[i], vel[i], goal[i], p), atol=0)
-    assert compared >= b * n * 0.9
-    # the named slices read what they say
-    np.testing.assert_allclose(obs[..., lay["vel"]], vel, atol=0)
-    np.testing.assert_allclose(obs[..., lay["pos"]], pos, atol=0)
-    np.testing.assert_allclose(obs[..., lay["goal_rel"]], goal - pos, atol=1e-6)
-    np.testing.assert_allclose(obs[..., lay["r_safe"]], p.safe_distance, atol=1e-7)
-    if p.index_slots:
-        np.testing.assert_array_equal(
-            obs[0][:, lay["index"]].argmax(-1), np.arange(n) % p.index_slots
+        np.testing.assert_allclose(
+            gs[i], ref_global_state(pos[i], vel[i], goal[i], active[i], p), atol=1e-7
         )
+    assert compared >= b * n * 0.9
+    act = active
+    assert not obs[~act].any()
+    on = obs[act]
+    np.testing.assert_allclose(on[:, lay["vel"]], vel[act], atol=1e-7)
+    np.testing.assert_allclose(on[:, lay["r_safe"]], p.safe_distance, atol=1e-7)
+    if p.obs_mode == "paper":
+        np.testing.assert_allclose(on[:, lay["pos"]], pos[act], atol=1e-6)
+        np.testing.assert_allclose(on[:, lay["goal_rel"]], (goal - pos)[act], atol=1e-6)
+    else:
+        g = on[:, lay["goal_rel"]]
+        assert (np.linalg.norm(g, axis=-1) <= p.goal_obs_clip + 1e-5).all()
+        walls = on[:, lay["walls"]]
+        assert (walls >= -1e-6).all() and (walls <= p.sensing_radius + 1e-6).all()
+    if p.index_slots:
+        idx = np.broadcast_to(np.arange(n) % p.index_slots, (b, n))[act]
+        np.testing.assert_array_equal(on[:, lay["index"]].argmax(-1), idx)
+    if not k:
+        return
     nb = obs[..., lay["neighbors"]].reshape(b, n, k, width)
-    if k > n - 1:  # padding slots are zero and masked
+    mask = nb[..., -1]
+    assert set(np.unique(mask)) <= {0.0, 1.0}
+    assert not nb[mask == 0].any()  # masked slots are all zero
+    dist = np.linalg.norm(nb[..., :2], axis=-1)
+    vis = mask == 1
+    assert (dist[vis] <= p.sensing_radius + 1e-6).all()
+    assert (np.diff(mask, axis=-1) <= 0).all()  # visible slots first
+    both = vis[..., 1:] & vis[..., :-1]
+    assert (np.diff(dist, axis=-1)[both] >= -1e-6).all()  # nearest first
+    seen = np.broadcast_to(np.minimum(act.sum(-1, keepdims=True) - 1, k), act.shape)
+    assert (mask.sum(-1) <= seen)[act].all()  # at most the active others, at most k
+    if n > 1 and k >= n - 1:  # more slots than others: the last ones are always empty
         assert not nb[:, :, n - 1 :].any()
-    if k and n > 1:
-        mask = nb[..., -1]
-        assert set(np.unique(mask)) <= {0.0, 1.0}
-        assert not nb[mask == 0].any()  # masked slots are all zero
-        if math.isfinite(p.sensing_radius):
-            assert (mask[:, :, : min(k, n - 1)] == 0).any()  # some neighbour was out of range
-        dist = np.linalg.norm(nb[..., :2], axis=-1)
-        vis = mask == 1
-        assert (dist[vis] <= p.sensing_radius + 1e-6).all()
-        assert (np.diff(mask, axis=-1) <= 0).all()  # visible slots first
-        both = vis[..., 1:] & vis[..., :-1]
-        assert (np.diff(dist, axis=-1)[both] >= -1e-6).all()  # nearest first
+    if n > 1 and math.isfinite(p.sensing_radius):  # some active robot was out of range
+        assert (mask.sum(-1) < seen)[act].any()
 
 
-def test_global_state_layout():
-    p = EnvParams()
-    s, g = scenarios.crossing()
-    _, st = ENV.reset_to(s, g, p)
-    st = st.replace(vel=jnp.full((3, 2), 0.5))
-    gs = ENV.global_state(st, p)
-    assert gs.shape == (12,) == (ENV.global_state_dim(p),)
-    np.testing.assert_allclose(gs, np.concatenate([np.ravel(s), np.ravel(g)]), atol=1e-7)
-    pv = p.replace(global_state_velocities=True)
-    gv = jax.jit(ENV.global_state)(st, pv)
-    assert gv.shape == (18,) == (ENV.global_state_dim(pv),)
-    np.testing.assert_allclose(gv[12:], 0.5)
+def test_neighbor_slots_hand_scene_masks_radius_and_inactive():
+    """Exact slots: robot 0 sees robot 1 (0.3 m) then robot 2 (0.45 m); robot 3 (0.7 m) is beyond
+    the 0.5 m sensing radius and the inactive slots 4 and 5 (closer than all) are never seen."""
+    p = EnvParams(num_robots=6, num_neighbors=4, sensing_radius=0.5)
+    pos = [[0, 0], [0.3, 0], [0, 0.45], [0.7, 0], [0.1, 0.1], [0.05, 0]]
+    vel = [[0.1, 0], [0, 0.2], [0, 0], [-0.1, 0], [1, 1], [1, 1]]
+    st = make_state(pos, [[0.5, 0.5]] * 6, vel=vel, active=[1, 1, 1, 1, 0, 0])
+    obs = np.asarray(J_OBS(st, p))
+    nb = obs[:, obs_layout(p)["neighbors"]].reshape(6, 4, 5)
+    np.testing.assert_allclose(nb[0, 0], [0.3, 0, -0.1, 0.2, 1], atol=1e-6)
+    np.testing.assert_allclose(nb[0, 1], [0, 0.45, -0.1, 0, 1], atol=1e-6)
+    assert not nb[0, 2:].any()
+    np.testing.assert_allclose(nb[3, 0], [-0.4, 0, 0.1, 0.2, 1], atol=1e-6)  # only robot 1
+    assert not nb[3, 1:].any()
+    assert not obs[4:].any()
+    walls = obs[:, obs_layout(p)["walls"]]
+    np.testing.assert_allclose(walls[3], [0.3, 0.5, 0.5, 0.5], atol=1e-6)  # clipped to 0.5
+    np.testing.assert_allclose(obs[0, obs_layout(p)["goal_rel"]], [0.5, 0.5], atol=1e-6)
 
 
 # ------------------------------------------------------------------ the six-value step
 def test_truncation_and_termination():
-    p = EnvParams(episode_length=5)
+    p = EnvParams()
     s, g = scenarios.crossing()
     _, st = ENV.reset_to(s, g, p)
-    for t in range(1, 6):
+    st = st.replace(time=jnp.int32(45))
+    for t in range(46, 52):
         _, st, _, term, trunc, _ = J_STEP_ENV(KEY, st, jnp.zeros((3, 2)), p)
         assert term.shape == trunc.shape == () and term.dtype == trunc.dtype == jnp.bool_
         assert int(st.time) == t
-        assert bool(trunc) == (t == 5), t
+        assert bool(trunc) == (t >= 50), t
         assert not bool(term)
 
     # everyone on its goal: still not terminated by default ...
-    s, g = scenarios.crossing()
-    on_goal = make_state(g, g)
+    on_goal = make_state(np.asarray(g), g)
     _, _, r, term, trunc, info = J_STEP_ENV(KEY, on_goal, jnp.zeros((3, 2)), p)
     assert bool(info["reached"].all()) and not bool(term) and not bool(trunc)
     np.testing.assert_allclose(r, 1.0)
@@ -676,85 +1002,126 @@ def test_truncation_and_termination():
     pt = p.replace(terminate_on_success=True)
     _, _, _, term, trunc, _ = J_STEP_ENV(KEY, on_goal, jnp.zeros((3, 2)), pt)
     assert bool(term) and not bool(trunc)
-    # not everyone there: no termination
+    # not everyone there: no termination; an inactive robot away from its goal does not count
     partly = make_state(np.concatenate([np.zeros((1, 2)), np.asarray(g)[1:]]), g)
     _, _, _, term, _, info = J_STEP_ENV(KEY, partly, jnp.zeros((3, 2)), pt)
     assert not bool(term) and list(np.asarray(info["reached"])) == [False, True, True]
+    padded = partly.replace(active=jnp.array([False, True, True]))
+    assert bool(J_STEP_ENV(KEY, padded, jnp.zeros((3, 2)), pt)[3])
 
 
-def test_step_auto_reset():
-    p = EnvParams(episode_length=3)
+def test_step_auto_reset_is_the_reset_of_the_split_key():
+    """A finished episode continues from exactly ``reset(jax.random.split(key)[1])``; an
+    unfinished one is exactly ``step_env``."""
+    p = P_PADDED
     _, st = J_RESET(KEY, p)
     for t in range(1, 8):
+        if t % 3 == 1:  # three steps before the time limit
+            st = st.replace(time=jnp.int32(p.episode_length - 3))
         k = jax.random.fold_in(KEY, t)
-        a = jax.random.uniform(k, (3, 2), minval=-1, maxval=1)
+        a = jax.random.uniform(k, (p.num_robots, 2), minval=-1, maxval=1)
         o_ref, s_ref, r_ref, _, tr_ref, _ = J_STEP_ENV(k, st, a, p)
         obs, new, r, term, trunc, info = J_STEP(k, st, a, p)
         np.testing.assert_allclose(r, r_ref, atol=1e-6)
         assert bool(trunc) == bool(tr_ref) == (t % 3 == 0) and not bool(term)
         np.testing.assert_allclose(info["final_obs"], o_ref, atol=1e-6)
-        np.testing.assert_allclose(info["final_state"].pos, s_ref.pos, atol=1e-6)
+        assert_trees_equal(info["final_state"], s_ref, atol=1e-6)
         if t % 3:
-            for x, y in zip(jax.tree.leaves(new), jax.tree.leaves(s_ref), strict=True):
-                np.testing.assert_allclose(x, y, atol=1e-6)
-            np.testing.assert_allclose(obs, o_ref, atol=1e-6)
-        else:  # a fresh scene
-            assert int(new.time) == 0 and not np.asarray(new.vel).any()
-            assert not np.allclose(new.pos, s_ref.pos) and not np.allclose(new.goal, st.goal)
-            assert min_pair_distance(new.pos) >= p.safe_distance
-            assert min_pair_distance(new.goal) >= p.safe_distance
-            assert np.abs(np.asarray(new.pos)).max() <= p.arena_half_size
-            np.testing.assert_allclose(obs, J_OBS(new, p), atol=1e-6)
-            assert not np.allclose(obs, o_ref)
+            assert_trees_equal((obs, new), (o_ref, s_ref), atol=1e-6)
+        else:  # a fresh scene of the training distribution
+            o_re, s_re = J_RESET(jax.random.split(k)[1], p)
+            assert_trees_equal((obs, new), (o_re, s_re), atol=1e-6)
+            assert not np.allclose(new.pos, s_ref.pos)
         st = new
 
 
 @pytest.mark.parametrize("batched", [True, False], ids=["step_batch", "vmap_step"])
 def test_batched_auto_reset_only_where_done(batched):
-    p = EnvParams(episode_length=3)
+    p = P_PADDED
     b = B
     _, st = J_RESET_BATCH(KEY, p, b)
     # worlds 0, 2, 5 finish on the next step; the others are mid-episode
-    st = st.replace(time=jnp.array([2, 0, 2, 1, 0, 2], jnp.int32))
+    st = st.replace(time=jnp.array([19, 0, 19, 7, 0, 19], jnp.int32))
     ends = np.array([1, 0, 1, 0, 0, 1], bool)
-    a = jax.random.uniform(jax.random.key(5), (b, 3, 2), minval=-1, maxval=1)
+    a = jax.random.uniform(jax.random.key(5), (b, p.num_robots, 2), minval=-1, maxval=1)
     o_ref, s_ref, r_ref, te_ref, tr_ref, i_ref = J_VSTEP_ENV(KEY, st, a, p)
+    key = jax.random.key(9)
     if batched:
-        obs, new, r, te, tr, info = J_STEP_BATCH(jax.random.key(9), st, a, p)
+        obs, new, r, te, tr, info = J_STEP_BATCH(key, st, a, p)
+        o_re, s_re = J_RESET_BATCH(jax.random.split(key)[1], p, b)
     else:
-        obs, new, r, te, tr, info = J_VSTEP(jax.random.split(jax.random.key(9), b), st, a, p)
+        keys = jax.random.split(key, b)
+        obs, new, r, te, tr, info = J_VSTEP(keys, st, a, p)
+        fresh = [J_RESET(jax.random.split(k)[1], p) for k in keys]
+        o_re, s_re = jax.tree.map(lambda *x: jnp.stack(x), *fresh)
     np.testing.assert_array_equal(tr, ends)
     np.testing.assert_array_equal(tr_ref, ends)
     np.testing.assert_array_equal(te, te_ref)
     np.testing.assert_allclose(r, r_ref, atol=1e-6)
     np.testing.assert_allclose(info["final_obs"], o_ref, atol=1e-6)
+    assert_trees_equal(info["final_state"], s_ref, atol=1e-6)
     for name in ("reached", "collisions", "invalid_action"):
         np.testing.assert_array_equal(info[name], i_ref[name])
-    keep = ~ends
-    for x, y in zip(jax.tree.leaves(new), jax.tree.leaves(s_ref), strict=True):
-        np.testing.assert_allclose(np.asarray(x)[keep], np.asarray(y)[keep], atol=1e-6)
-    np.testing.assert_allclose(np.asarray(obs)[keep], np.asarray(o_ref)[keep], atol=1e-6)
-    np.testing.assert_array_equal(np.asarray(new.time)[ends], 0)
-    assert not np.asarray(new.vel)[ends].any()
-    assert not np.isclose(np.asarray(new.goal)[ends], np.asarray(st.goal)[ends]).all(-1).any()
-    assert min_pair_distance(np.asarray(new.pos)[ends]).min() >= p.safe_distance
-    np.testing.assert_allclose(obs, J_VOBS(new, p), atol=1e-6)
-    # distinct fresh scenes per world
+    pick = lambda tree, m: jax.tree.map(lambda x: np.asarray(x)[m], tree)
+    assert_trees_equal(pick((obs, new), ~ends), pick((o_ref, s_ref), ~ends), atol=1e-6)
+    assert_trees_equal(pick((obs, new), ends), pick((o_re, s_re), ends), atol=1e-6)
     assert len(np.unique(np.asarray(new.pos)[ends].reshape(3, -1), axis=0)) == 3
 
 
+class _CountingEnv(MultiRobotEnv):
+    """Records, at run time, every world for which a reset was computed."""
+
+    def __init__(self):
+        self.calls = []
+
+    def reset(self, key, params):
+        out = super().reset(key, params)
+        jax.debug.callback(lambda t: self.calls.append(np.size(t)), out[1].time)
+        return out
+
+
+def test_vmap_step_computes_no_reset_on_steps_where_no_world_finished():
+    """``vmap(env.step)`` skips the reset entirely while no world finishes (the speed of the
+    per-world auto-reset), and computes it when one does."""
+    env = _CountingEnv()
+    p = P_PADDED
+    vstep = jax.jit(jax.vmap(env.step, (0, 0, 0, None)))
+    _, st = J_RESET_BATCH(KEY, p, B)
+    st = st.replace(time=jnp.full(B, p.episode_length - 4, jnp.int32))
+    a = jnp.zeros((B, p.num_robots, 2))
+    keys = jax.random.split(KEY, B)
+    for t in range(1, 4):
+        _, st, *_ = vstep(keys, st, a, p)
+        jax.effects_barrier()
+        assert env.calls == [], t
+    _, st, _, _, trunc, _ = vstep(keys, st, a, p)  # the 4th step ends every episode
+    jax.effects_barrier()
+    assert np.asarray(trunc).all() and env.calls and not np.asarray(st.time).any()
+
+
+def test_only_where_computes_fn_where_pred_and_zeros_elsewhere():
+    fn = lambda x: (x * 2.0, x.astype(jnp.int32) + 1)
+    x = jnp.arange(4.0) + 1.0
+    pred = jnp.array([True, False, True, False])
+    out = jax.jit(jax.vmap(lambda p, v: only_where(p, fn, v)))(pred, x)
+    np.testing.assert_array_equal(out[0], [2.0, 0.0, 6.0, 0.0])
+    np.testing.assert_array_equal(out[1], [2, 0, 4, 0])
+    none = jax.jit(jax.vmap(lambda p, v: only_where(p, fn, v)))(jnp.zeros(4, bool), x)
+    assert not np.asarray(none[0]).any() and not np.asarray(none[1]).any()
+    np.testing.assert_array_equal(only_where(jnp.array(True), fn, jnp.float32(3))[0], 6.0)
+
+
 def test_step_batch_equals_vmap_step_env_on_non_final_steps():
-    p = EnvParams(episode_length=50)
+    p = P_PADDED
     b = B
     _, st = J_RESET_BATCH(jax.random.key(3), p, b)
     key = jax.random.key(4)
     for _ in range(6):
         key, ka, ks = jax.random.split(key, 3)
-        a = jax.random.uniform(ka, (b, 3, 2), minval=-2, maxval=2)
+        a = jax.random.uniform(ka, (b, p.num_robots, 2), minval=-2, maxval=2)
         ref = J_VSTEP_ENV(ks, st, a, p)
         out = J_STEP_BATCH(ks, st, a, p)
-        for x, y in zip(jax.tree.leaves(out[:5]), jax.tree.leaves(ref[:5]), strict=True):
-            np.testing.assert_allclose(x, y, atol=1e-6)
+        assert_trees_equal(out[:5], ref[:5], atol=1e-6)
         for name in ref[5]:
             np.testing.assert_allclose(out[5][name], ref[5][name], atol=1e-6)
         st = out[1]
@@ -762,39 +1129,45 @@ def test_step_batch_equals_vmap_step_env_on_non_final_steps():
 
 
 def test_non_finite_actions_are_zero_and_flagged():
-    p = EnvParams()
+    p = P_PADDED
     s, g = scenarios.crossing()
-    st = make_state(s, g, vel=[[0.3, 0.1], [-0.2, 0.4], [0.0, -0.5]])
-    bad = jnp.array([[jnp.nan, 0.5], [jnp.inf, -jnp.inf], [0.7, -0.2]], jnp.float32)
-    clean = jnp.array([[0.0, 0.0], [0.0, 0.0], [0.7, -0.2]], jnp.float32)
+    pad = lambda a: np.concatenate([np.asarray(a), np.full((2, 2), 0.5)])
+    st = make_state(pad(s), pad(g), vel=pad([[0.3, 0.1], [-0.2, 0.4], [0.0, -0.5]]))
+    st = st.replace(active=jnp.arange(5) < 3)
+    nan = np.nan
+    bad = jnp.array([[nan, 0.5], [np.inf, -np.inf], [0.7, -0.2], [nan, 0], [0, 0]], jnp.float32)
+    clean = jnp.array([[0, 0], [0, 0], [0.7, -0.2], [0, 0], [0, 0]], jnp.float32)
     o1, s1, r1, _, _, i1 = J_STEP(KEY, st, bad, p)
     o2, s2, r2, _, _, i2 = J_STEP(KEY, st, clean, p)
-    np.testing.assert_array_equal(i1["invalid_action"], [True, True, False])
-    np.testing.assert_array_equal(i2["invalid_action"], [False, False, False])
+    np.testing.assert_array_equal(i1["invalid_action"], [True, True, False, False, False])
+    assert not np.asarray(i2["invalid_action"]).any()
     for x, y in zip(jax.tree.leaves((o1, s1, r1)), jax.tree.leaves((o2, s2, r2)), strict=True):
         assert np.isfinite(np.asarray(x, np.float64)).all()
         np.testing.assert_array_equal(x, y)
     # batched too
     _, sb = J_RESET_BATCH(KEY, p, B)
-    ab = jnp.full((B, 3, 2), jnp.nan, jnp.float32)
+    ab = jnp.full((B, 5, 2), jnp.nan, jnp.float32)
     obs, new, r, *_, info = J_STEP_BATCH(KEY, sb, ab, p)
-    assert np.asarray(info["invalid_action"]).all()
+    np.testing.assert_array_equal(info["invalid_action"], sb.active)
     assert np.isfinite(np.asarray(obs)).all() and np.isfinite(np.asarray(r)).all()
 
 
 # ------------------------------------------------------------------ compilation
-def test_stepping_twice_compiles_once():
-    """Stepping again with new values (state, action, key, float params) never retraces."""
-    p = EnvParams()
+def test_stepping_again_compiles_once():
+    """Stepping again with new values (state, action, key, team masks, arenas, float params)
+    never retraces."""
+    p = P_PADDED
     _, st = J_RESET(KEY, p)
     _, sb = J_RESET_BATCH(KEY, p, B)
-    new_floats = p.replace(dt=0.2, r_th=0.1, sensing_radius=0.7, damping=0.5)
+    new_floats = p.replace(dt=0.2, r_th=0.1, sensing_radius=0.7, damping=0.5, density_max=2.5)
+    n = p.num_robots
     counts, sizes = [], []
     for i, params in enumerate([p, p, new_floats]):
         k = jax.random.key(i)
-        a = jax.random.uniform(k, (3, 2))
+        a = jax.random.uniform(k, (n, 2))
         _, st, *_ = J_STEP(k, st, a, params)
-        _, sb, *_ = J_STEP_BATCH(k, sb, jnp.broadcast_to(a, (B, 3, 2)), params)
+        _, sb, *_ = J_STEP_BATCH(k, sb, jnp.broadcast_to(a, (B, n, 2)), params)
+        st = st.replace(active=jnp.arange(n) < 2 + i, arena=jnp.float32(1.0 + i))
         jax.block_until_ready((st, sb))
         counts.append((TRACES["step"], TRACES["step_batch"]))
         sizes.append((J_STEP._cache_size(), J_STEP_BATCH._cache_size()))
@@ -805,7 +1178,7 @@ def test_stepping_twice_compiles_once():
 
 
 # ------------------------------------------------------------------ team-size agnostic policy
-def test_untrained_policy_runs_on_3_6_12_robots():
+def test_one_untrained_policy_runs_on_3_6_12_robots_in_their_slots():
     p3 = EnvParams()
     width = obs_dim(p3)
     w = jax.random.normal(jax.random.key(42), (width, 2)) * 0.5
@@ -813,27 +1186,24 @@ def test_untrained_policy_runs_on_3_6_12_robots():
     def policy(obs):  # an untrained linear actor, shared by every robot
         return jnp.tanh(obs @ w)
 
+    bil_n, bil_h = scenarios.scenario_arena("bilateral", 12)
     cases = [
-        (scenarios.crossing(), EnvParams(num_robots=3)),
-        (scenarios.one_sided(None, 6), EnvParams(num_robots=6)),
-        (scenarios.bilateral(None, 12), EnvParams(num_robots=12, arena_half_size=0.8)),
-        (tuple(a[0] for a in J_RANDOM(KEYS, 12, 1.0, 0.3)), EnvParams(num_robots=12)),
+        (scenarios.crossing(), EnvParams(num_robots=3), 1.0),
+        (scenarios.crossing(), EnvParams(num_robots=8), 1.0),  # 3 robots in 8 slots
+        (scenarios.one_sided(None, 6), EnvParams(num_robots=8), 1.0),  # 6 in 8
+        (scenarios.bilateral(None, bil_n), EnvParams(num_robots=12), bil_h),
     ]
-    for (s, g), params in cases:
-        n = params.num_robots
+    for (s, g), params, half in cases:
         assert obs_dim(params) == width
-        st = make_state(s, g)
-        obs = J_OBS(st, params)
+        obs, st = ENV.reset_to(s, g, params, half)
         rewards = []
         for _ in range(20):
             obs, st, r, *_ = J_STEP_ENV(KEY, st, policy(obs), params)
             rewards.append(r)
+        n = params.num_robots
         assert obs.shape == (n, width) and np.shape(rewards) == (20, n)
         assert np.isfinite(np.asarray(obs)).all() and np.isfinite(np.asarray(rewards)).all()
-        # index code of robot i is that of trained actor i mod 3
-        np.testing.assert_array_equal(
-            np.asarray(obs[:, obs_layout(params)["index"]]).argmax(-1), np.arange(n) % 3
-        )
+        np.testing.assert_array_equal(np.asarray(st.active), np.arange(n) < s.shape[0])
 
 
 # ------------------------------------------------------------------ bad input
@@ -851,73 +1221,73 @@ def test_wrong_action_shape():
 
 
 @pytest.mark.parametrize(
-    "field, value",
+    "kwargs, field, accepted",
     [
-        ("num_robots", 0),
-        ("num_robots", -2),
-        ("num_neighbors", -1),
-        ("episode_length", 0),
-        ("dt", 0.0),
-        ("dt", -0.1),
-        ("dt", math.nan),
-        ("arena_half_size", 0.0),
-        ("arena_half_size", math.inf),
-        ("goal_radius", 0.0),
-        ("goal_radius", -0.1),
-        ("safe_distance", 0.0),
-        ("safe_distance", -0.3),
-        ("r_th", 0.0),
-        ("sensing_radius", 0.0),
-        ("sensing_radius", -1.0),
-        ("max_speed", 0.0),
-        ("max_accel", -1.0),
-        ("damping", -0.1),
-        ("damping", 1.0),
-        ("damping", 1.5),
+        (dict(num_robots=0), "num_robots", ">= 1"),
+        (dict(num_robots=-2), "num_robots", ">= 1"),
+        (dict(min_team_size=4), "min_team_size", r"in \[0, num_robots=3\]"),
+        (dict(min_team_size=-1), "min_team_size", r"in \[0, num_robots=3\]"),
+        (dict(num_neighbors=-1), "num_neighbors", ">= 0"),
+        (dict(index_slots=-1), "index_slots", ">= 0"),
+        (dict(episode_length=0), "episode_length", ">= 1"),
+        (dict(obs_mode="absolute"), "obs_mode", "one of"),
+        (dict(dt=0.0), "dt", "positive and finite"),
+        (dict(dt=-0.1), "dt", "positive and finite"),
+        (dict(dt=math.nan), "dt", "positive and finite"),
+        (dict(dt=math.inf), "dt", "positive and finite"),
+        (dict(arena_half_size=0.0), "arena_half_size", "positive and finite"),
+        (dict(arena_half_size=math.inf), "arena_half_size", "positive and finite"),
+        (dict(goal_radius=-0.1), "goal_radius", "positive and finite"),
+        (dict(safe_distance=0.0), "safe_distance", "positive and finite"),
+        (dict(safe_distance=math.inf), "safe_distance", "positive and finite"),
+        (dict(r_th=0.0), "r_th", "positive and finite"),
+        (dict(max_speed=0.0), "max_speed", "positive and finite"),
+        (dict(max_accel=-1.0), "max_accel", "positive and finite"),
+        (dict(sensing_radius=0.0), "sensing_radius", "positive"),
+        (dict(sensing_radius=math.nan), "sensing_radius", "positive"),
+        (dict(goal_obs_clip=-1.0), "goal_obs_clip", "positive"),
+        (dict(damping=-0.1), "damping", r"in \[0, 1\)"),
+        (dict(damping=1.0), "damping", r"in \[0, 1\)"),
+        (dict(goal_reward=math.nan), "goal_reward", "finite"),
+        (dict(collision_penalty=-math.inf), "collision_penalty", "finite"),
+        (dict(density_min=-1.0), "density_min", ">= 0 and finite"),
+        (dict(density_max=math.inf), "density_max", ">= 0 and finite"),
+        (dict(density_min=1.0), "density_min", "needs density_max > 0"),
+        (dict(density_min=3.0, density_max=2.0), "density_min", r"in \(0, density_max=2.0\]"),
+        (dict(density_min=0.0, density_max=2.0), "density_min", r"in \(0, density_max=2.0\]"),
+        (dict(density_min=1.0, density_max=CAP * 1.2), "density_max", f"at most {CAP:.2f}"),
+        (dict(num_robots=13, arena_half_size=0.6), "arena_half_size", "at most 7 fit"),
     ],
 )
-def test_bad_params_name_the_field(field, value):
-    p = EnvParams(**{field: value})
-    with pytest.raises(ValueError, match=rf"EnvParams\.{field}\b"):
-        envs.validate_params(p)
-    with pytest.raises(ValueError, match=rf"EnvParams\.{field}\b"):
-        ENV.reset(KEY, p)
-    s, g = scenarios.crossing()
-    with pytest.raises(ValueError, match=field):
-        ENV.reset_to(s, g, p)
+def test_bad_params_name_the_field_and_the_accepted_range(kwargs, field, accepted):
+    p = EnvParams(**kwargs)
+    for call in (
+        lambda: envs.validate_params(p),
+        lambda: ENV.reset(KEY, p),
+        lambda: ENV.reset_to(*scenarios.crossing(), p),
+    ):
+        with pytest.raises(ValueError, match=rf"EnvParams[.:].*{field}\b.*{accepted}"):
+            call()
 
 
-@pytest.mark.parametrize("field", ["dt", "goal_radius", "safe_distance", "r_th", "max_accel"])
-def test_infinite_params_rejected(field):
-    """Only ``sensing_radius`` means something when infinite ("unlimited")."""
-    with pytest.raises(ValueError, match=rf"EnvParams\.{field}\b"):
-        envs.validate_params(EnvParams(**{field: math.inf}))
-
-
-def test_static_bad_params_rejected_under_jit():
+def test_static_bad_params_rejected_under_jit_and_types_checked():
     with pytest.raises(ValueError, match="num_robots"):
         J_RESET(KEY, EnvParams(num_robots=0))
+    with pytest.raises(ValueError, match="min_team_size"):
+        J_RESET(KEY, EnvParams(num_robots=4, min_team_size=5))
     with pytest.raises(ValueError, match="num_neighbors"):
         J_RESET(KEY, EnvParams(num_neighbors=-1))
     with pytest.raises(TypeError, match="num_robots"):
         ENV.reset(KEY, EnvParams(num_robots=3.0))
+    with pytest.raises(TypeError, match="min_team_size"):
+        ENV.reset(KEY, EnvParams(min_team_size=1.5))
     with pytest.raises(TypeError, match="EnvParams"):
         envs.validate_params({"num_robots": 3})
 
 
-def test_arena_too_small():
-    for n, half in [(12, 0.2), (40, 1.0), (3, 0.05)]:
-        p = EnvParams(num_robots=n, arena_half_size=half)
-        with pytest.raises(ValueError, match="arena_half_size.*too small"):
-            envs.validate_params(p)
-        with pytest.raises(ValueError, match="too small"):
-            ENV.reset(KEY, p)
-    envs.validate_params(EnvParams(num_robots=12, arena_half_size=0.8))  # bilateral fits
-
-
 def test_params_round_tripped_through_jit_are_accepted():
     """Params returned by a jitted function (or restored from a checkpoint) hold 0-d arrays."""
-    p = jax.jit(lambda q: q)(EnvParams(episode_length=7))
+    p = jax.jit(lambda q: q)(P_PADDED)
     envs.validate_params(p)
     s, g = scenarios.crossing()
     ENV.reset_to(s, g, p)
@@ -934,53 +1304,65 @@ def test_reset_to_bad_scenes_name_the_field_and_robot():
         return a
 
     cases = [
-        (with_row(s, 1, [np.nan, 0.0]), g, r"starts\[1\] is not finite"),
-        (s, with_row(g, 2, [0.0, np.inf]), r"goals\[2\] is not finite"),
-        (with_row(s, 0, [1.5, 0.0]), g, r"starts\[0\].*outside the arena"),
-        (s, with_row(g, 2, [0.0, -1.01]), r"goals\[2\].*outside the arena"),
-        (with_row(s, 2, [0.7, -0.3]), g, r"starts\[1\] and starts\[2\].*safe_distance"),
-        (s, with_row(g, 1, [0.6, 0.4]), r"goals\[0\] and goals\[1\].*safe_distance"),
-        (s[:2], g, r"starts must have shape \[num_robots=3, 2\]"),
-        (s, np.zeros((3, 3)), r"goals must have shape"),
+        (with_row(s, 1, [np.nan, 0.0]), g, p, None, r"starts\[1\] is not finite"),
+        (s, with_row(g, 2, [0.0, np.inf]), p, None, r"goals\[2\] is not finite"),
+        (with_row(s, 0, [1.5, 0.0]), g, p, None, r"starts\[0\].*outside the arena \[-1.0"),
+        (s, with_row(g, 2, [0.0, -1.01]), p, None, r"goals\[2\].*outside the arena"),
+        (s, g, p, 0.72, r"starts\[2\].*outside the arena \[-0.72"),
+        (with_row(s, 2, [0.7, -0.3]), g, p, None, r"starts\[1\] and starts\[2\].*safe_distance"),
+        (s, with_row(g, 1, [0.6, 0.4]), p, None, r"goals\[0\] and goals\[1\].*safe_distance"),
+        (np.zeros((0, 2)), np.zeros((0, 2)), p, None, r"1 <= n <= num_robots=3"),
+        (np.zeros((4, 2)), np.zeros((4, 2)), p, None, r"1 <= n <= num_robots=3"),
+        (s, np.zeros((3, 3)), p, None, r"goals must have the shape of starts"),
+        (s, g, p, -1.0, r"arena must be a positive finite half-size"),
+        (s, g, p, math.nan, r"arena must be a positive finite half-size"),
     ]
-    for starts, goals, msg in cases:
+    for starts, goals, params, arena, msg in cases:
         with pytest.raises(ValueError, match=msg):
-            ENV.reset_to(starts, goals, p)
-    # the same scene in a larger team is out of shape too
-    with pytest.raises(ValueError, match="num_robots=6"):
-        ENV.reset_to(s, g, EnvParams(num_robots=6))
-    # one_sided with more robots than its column holds leaves the arena: refused, not clipped
-    s12, g12 = scenarios.one_sided(None, 12)
+            ENV.reset_to(starts, goals, params, arena)
+    # a scene in a larger arena than the default one: accepted when the arena is given
+    big = np.asarray(scenarios.one_sided(None, 12)[0])
     with pytest.raises(ValueError, match="outside the arena"):
-        ENV.reset_to(s12, g12, EnvParams(num_robots=12))
+        ENV.reset_to(big, big[::-1], EnvParams(num_robots=12))
+    _, st = ENV.reset_to(big, big[::-1], EnvParams(num_robots=12), 1.5)
+    assert float(st.arena) == 1.5
+    # a traced arena is not checked against the default one
+    jax.jit(lambda h: ENV.reset_to(big, big[::-1], EnvParams(num_robots=12), h))(1.5)
 
 
 # ------------------------------------------------------------------ the benchmark's baseline
-def test_benchmark_numpy_world_matches_jax():
-    """The NumPy loop of experiments/bench_env.py is this world (so its ratio means something)."""
-    from experiments.bench_env import NumpyWorld
+def test_benchmark_numpy_worlds_match_jax():
+    """The NumPy baselines of experiments/bench_env.py are this world (so their ratios mean
+    something): four worlds stepped side by side with ``envs`` through an auto-reset."""
+    from experiments.bench_env import NumpyWorlds
 
-    p = EnvParams(num_robots=4, num_neighbors=2)
-    world = NumpyWorld(p, seed=0)
-    assert min_pair_distance(world.pos) >= p.safe_distance
-    np.testing.assert_allclose(world.obs(), ref_obs(world.pos, world.vel, world.goal, p)[0])
-    pos, goal = _scene_reward_cases()
-    st = make_state(pos, goal, vel=np.full((4, 2), 0.3))
-    world.pos, world.vel, world.goal, world.t = (
-        np.asarray(st.pos, np.float64),
-        np.asarray(st.vel, np.float64),
-        np.asarray(st.goal, np.float64),
-        0,
+    p = EnvParams()
+    worlds = NumpyWorlds(p, num_envs=4, seed=0)
+    for x in (worlds.pos, worlds.goal):
+        assert min_pair_distance(x).min() >= p.safe_distance and np.abs(x).max() <= 1.0
+    pos, goal, _ = _scene_reward_cases()
+    scale = jnp.array([1.0, 0.9, 0.8, 1.1])
+    st = jax.vmap(lambda o: make_state(np.asarray(pos[:3]) * o, goal[:3], np.full((3, 2), 0.3)))(
+        scale
     )
+    st = st.replace(time=jnp.full(4, 40, jnp.int32))
+    worlds.pos, worlds.vel, worlds.goal = (
+        np.asarray(x, np.float64) for x in (st.pos, st.vel, st.goal)
+    )
+    worlds.t = np.full(4, 40)
+    np.testing.assert_allclose(worlds.obs(), J_VIEWS(st, p)[0], atol=1e-5)
     rng = np.random.default_rng(0)
-    for _ in range(20):
-        a = rng.uniform(-2, 2, (4, 2))
-        obs, st, r, *_ = J_STEP_ENV(KEY, st, jnp.asarray(a, jnp.float32), p)
-        o_np, r_np, term, trunc, _ = world.step_env(a)
-        np.testing.assert_allclose(world.pos, st.pos, atol=1e-4)
+    for _ in range(9):
+        a = rng.uniform(-2, 2, (4, 3, 2))
+        obs, st, r, *_ = J_VSTEP_ENV(KEY, st, jnp.asarray(a, jnp.float32), p)
+        o_np, r_np, term, trunc, _ = worlds.step(a)
+        np.testing.assert_allclose(worlds.pos, st.pos, atol=1e-4)
         np.testing.assert_allclose(o_np, obs, atol=1e-4)
         np.testing.assert_allclose(r_np, r, atol=1e-4)
-        world.pos, world.vel = np.asarray(st.pos, np.float64), np.asarray(st.vel, np.float64)
-    world.t = p.episode_length - 1
-    _, _, _, trunc, info = world.step(np.zeros((4, 2)))
-    assert trunc and world.t == 0 and "final_obs" in info
+        assert not trunc.any()
+        worlds.pos, worlds.vel = (np.asarray(x, np.float64) for x in (st.pos, st.vel))
+    _, _, _, trunc, info = worlds.step(np.zeros((4, 3, 2)))
+    assert trunc.all() and not worlds.t.any() and "final_obs" in info
+    assert min_pair_distance(worlds.pos).min() >= p.safe_distance
+    with pytest.raises(ValueError, match="full teams"):
+        NumpyWorlds(P_PADDED)
