@@ -53,15 +53,15 @@ def _too_close(pts: jax.Array, active: jax.Array, min_sep: jax.Array) -> jax.Arr
 
 
 def _grid_fallback(
-    key: jax.Array, active: jax.Array, half: jax.Array, min_sep: jax.Array
+    u: jax.Array, active: jax.Array, half: jax.Array, min_sep: jax.Array
 ) -> jax.Array:
     """``[N, 2]`` points on distinct cells of a square grid of cells at least ``min_sep`` wide:
     the active ones are pairwise separated whenever the grid has a cell for each (the capacity
     ``validate_params`` enforces guarantees it). The cells are consecutive (row-major, from a
     random first cell), assigned to the robots in random order, each point jittered within its
-    cell's slack."""
+    cell's slack. ``u [3 N + 1]``: uniform numbers in [0, 1) for the order, the first cell and
+    the jitter."""
     num = active.shape[0]
-    u = jax.random.uniform(key, (3 * num + 1,))  # one draw: order, first cell, jitter
     sep = min_sep * (1 + 2 * SEPARATION_SLACK)
     m = jnp.maximum(jnp.floor(2 * half / sep), 1.0).astype(jnp.int32)  # cells per side
     cell = 2 * half / m
@@ -98,16 +98,19 @@ def _place_apart(
     set is placed by ``_grid_fallback`` instead, which separates it whenever the grid holds it.
     """
     num = active.shape[0]
-    k_first, k_rounds, k_grid = jax.random.split(key, 3)
-
-    def draw(k: jax.Array, shape: tuple[int, ...]) -> jax.Array:
-        # one flat draw (much faster than a many-axis one under vmap on CPU), then reshaped
-        size = math.prod(shape) * num * 2
-        u = jax.random.uniform(k, (size,), minval=-half, maxval=half)
-        return u.reshape(shape + (num, 2))
-
+    k_once, k_rounds = jax.random.split(key)
     first = min(FIRST_ROUNDS, max_tries)
-    cand = draw(k_first, (first, sets))
+    # One flat draw (far faster to run and to compile than several, or than a many-axis one,
+    # under vmap on CPU) for the first rounds' candidates and the grid fallback's numbers.
+    n_cand, n_grid = first * sets * num * 2, sets * (3 * num + 1)
+    u = jax.random.uniform(k_once, (n_cand + n_grid,))
+    cand = ((2 * u[:n_cand] - 1) * half).reshape(first, sets, num, 2)
+    grid_u = u[n_cand:].reshape(sets, 3 * num + 1)
+
+    def draw(k: jax.Array) -> jax.Array:
+        u = jax.random.uniform(k, (sets * num * 2,), minval=-half, maxval=half)
+        return u.reshape(sets, num, 2)
+
     pts = cand[0]
     bad = _too_close(pts, active, min_sep)  # [sets, N]
     for r in range(1, first):
@@ -116,7 +119,7 @@ def _place_apart(
 
     def redraw(carry):
         i, pts, bad = carry
-        pts = jnp.where(bad[..., None], draw(jax.random.fold_in(k_rounds, i), (sets,)), pts)
+        pts = jnp.where(bad[..., None], draw(jax.random.fold_in(k_rounds, i)), pts)
         return i + 1, pts, _too_close(pts, active, min_sep)
 
     _, pts, bad = jax.lax.while_loop(
@@ -126,9 +129,7 @@ def _place_apart(
     )
     failed = bad.any(axis=-1)  # [sets]
     grid_sets = jax.vmap(_grid_fallback, (0, None, None, None))
-    grid = only_where(
-        failed.any(), lambda k: grid_sets(jax.random.split(k, sets), active, half, min_sep), k_grid
-    )
+    grid = only_where(failed.any(), lambda g: grid_sets(g, active, half, min_sep), grid_u)
     return jnp.where(failed[:, None, None], grid, pts)
 
 

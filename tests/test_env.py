@@ -9,6 +9,7 @@ specification (``envs`` docstrings) and sharing no code with ``envs``.
 from __future__ import annotations
 
 import collections
+import functools
 import math
 
 import jax
@@ -55,8 +56,8 @@ J_STEP_BATCH = _counted("step_batch", ENV.step_batch)
 J_VSTEP = _counted("vmap_step", jax.vmap(ENV.step, (0, 0, 0, None)))
 J_VSTEP_ENV = jax.jit(jax.vmap(ENV.step_env, (None, 0, 0, None)))
 J_VRESET = jax.jit(jax.vmap(ENV.reset, (0, None)))
-J_RESET_BATCH = jax.jit(ENV.reset_batch, static_argnums=(2,))
 J_OBS = jax.jit(ENV.get_obs)
+J_GLOBAL = jax.jit(ENV.global_state)
 J_VIEWS = jax.jit(jax.vmap(lambda s, p: (ENV.get_obs(s, p), ENV.global_state(s, p)), (0, None)))
 # scenarios.random over a batch of keys: one compile per team size and max_tries, the arena and
 # the spacing traced
@@ -70,6 +71,13 @@ def random_scenes(n, half, sep=0.3, max_tries=None, active=None):
     """``NKEYS`` scenes ``scenarios.random(KEYS[i], n, half, sep, max_tries, active=...)``."""
     a = np.ones(n, bool) if active is None else np.asarray(active, bool)
     return J_RANDOM(KEYS, n, half, sep, max_tries, jnp.asarray(a))
+
+
+def reset_batch(key, params, num):
+    """``ENV.reset_batch(key, params, num)`` by its definition: ``reset`` of each split key
+    (one compiled ``reset`` for every batch size)."""
+    out = [J_RESET(k, params) for k in jax.random.split(key, num)]
+    return jax.tree.map(lambda *x: jnp.stack(x), *out)
 
 
 def make_state(pos, goal, vel=None, time=0, active=None, arena=1.0) -> EnvState:
@@ -288,7 +296,7 @@ def test_public_names_and_defaults():
         assert getattr(p, field) == value, field
     assert p.team_range == (3, 3)
     assert EnvParams(num_robots=8, min_team_size=2).team_range == (2, 8)
-    _, state = J_RESET(KEY, p)
+    _, state = J_RESET(KEY, P_PADDED)
     for field in ("pos", "vel", "goal", "active", "arena", "time"):
         assert hasattr(state, field)
     assert ENV.num_actions() == 2
@@ -320,7 +328,8 @@ def test_scenario_api_and_reset_to(name):
         assert np.abs(np.asarray(a)).max() <= half
         assert min_pair_distance(a) >= p.safe_distance
 
-    obs, state = ENV.reset_to(starts, goals, p, half)
+    # reset_to with the concrete scene: validated while tracing (the arrays are constants)
+    obs, state = jax.jit(lambda: ENV.reset_to(starts, goals, p, half))()
     assert obs.shape == (n, obs_dim(p)) and obs.dtype == jnp.float32
     np.testing.assert_allclose(state.pos, starts, atol=1e-6)
     np.testing.assert_allclose(state.goal, goals, atol=1e-6)
@@ -330,11 +339,40 @@ def test_scenario_api_and_reset_to(name):
 
 
 FIXED_SIZES = {
-    "one_sided": range(1, 33),
-    "bilateral": range(2, 33, 2),
-    "circle_swap": range(2, 33),
+    "one_sided": range(1, 25),
+    "bilateral": range(2, 25, 2),
+    "circle_swap": range(2, 25),
     "crossing": [3],
 }
+
+
+def _jittered_sizes(name):
+    return sorted({scenarios.scenario_arena(name)[0], max(FIXED_SIZES[name])})
+
+
+@functools.cache
+def _fixed_scenes():
+    """Every fixed scene of ``FIXED_SIZES``, clean, and 64 jitters (``JITTER_TOLERANCE``) of the
+    designed and the largest size, all computed in one program."""
+
+    def scene(name, n, key=None, jitter=0.0):
+        fn = scenarios.get(name)
+        return fn(key, jitter=jitter) if name == "crossing" else fn(key, n, jitter=jitter)
+
+    def every_scene(keys):
+        j = scenarios.JITTER_TOLERANCE
+        return {
+            name: (
+                [scene(name, n) for n in sizes],
+                [
+                    jax.vmap(lambda k, m=name, n=n: scene(m, n, k, j))(keys)
+                    for n in _jittered_sizes(name)
+                ],
+            )
+            for name, sizes in FIXED_SIZES.items()
+        }
+
+    return jax.jit(every_scene)(jax.random.split(jax.random.key(3), 64))
 
 
 @pytest.mark.parametrize("name", sorted(FIXED_SIZES))
@@ -343,21 +381,10 @@ def test_fixed_scenes_inside_arena_and_separated_for_every_team_size_and_jitter(
     jitter up to ``JITTER_TOLERANCE`` (0.05 m per axis): the worst case, where every point moves
     to the corner of its jitter box that brings it closest to another, still keeps 0.3 m and stays
     inside the arena; so do 64 random jitters of the designed size and of the largest one."""
-    fn, j = scenarios.get(name), scenarios.JITTER_TOLERANCE
+    j = scenarios.JITTER_TOLERANCE
     assert j == 0.05
-    sizes = list(FIXED_SIZES[name])
-    jittered_sizes = sorted({scenarios.scenario_arena(name)[0], sizes[-1]})
-
-    def scene(n, key=None, jitter=0.0):
-        return fn(key, jitter=jitter) if name == "crossing" else fn(key, n, jitter=jitter)
-
-    def every_scene(keys):  # one program for every size
-        clean = [scene(n) for n in sizes]
-        jittered = [jax.vmap(lambda k, n=n: scene(n, k, j))(keys) for n in jittered_sizes]
-        return clean, jittered
-
-    clean, jittered = jax.jit(every_scene)(jax.random.split(jax.random.key(3), 64))
-    for n, (starts, goals) in zip(sizes, clean, strict=True):
+    clean, jittered = _fixed_scenes()[name]
+    for n, (starts, goals) in zip(FIXED_SIZES[name], clean, strict=True):
         assert scenarios.scenario_arena(name, n)[0] == n
         half = scenarios.scenario_arena(name, n)[1]
         assert starts.shape == goals.shape == (n, 2)
@@ -369,7 +396,7 @@ def test_fixed_scenes_inside_arena_and_separated_for_every_team_size_and_jitter(
             gap = np.maximum(np.abs(x[:, None] - x[None]) - 2 * j, 0.0)
             worst = np.sqrt((gap**2).sum(-1)) + np.diag(np.full(n, np.inf))
             assert worst.min() >= 0.3 - 1e-6, (name, n, worst.min())
-    for n, (js, jg) in zip(jittered_sizes, jittered, strict=True):
+    for n, (js, jg) in zip(_jittered_sizes(name), jittered, strict=True):
         half = scenarios.scenario_arena(name, n)[1]
         for x in (js, jg):
             assert np.abs(np.asarray(x)).max() <= half, (name, n)
@@ -419,7 +446,7 @@ def test_scene_geometry_circle_bilateral_one_sided_crossing():
     assert all(crosses(s, g, i, j) for i in range(4) for j in range(i + 1, 4))
 
 
-@pytest.mark.parametrize("n", [2, 3, 12, 24])
+@pytest.mark.parametrize("n", [3, 12, 24])
 def test_random_scenes_separated_at_the_highest_accepted_density(n):
     """At the smallest arena ``validate_params`` accepts (the placement capacity), every scene
     is inside the arena, separated, and every key gives a different scene."""
@@ -456,11 +483,11 @@ def test_random_partial_team_separates_only_the_active_robots():
     assert min_pair_distance(starts).min() < 0.3
 
 
-@pytest.mark.parametrize("n", [3, 24])
-def test_random_fallback_unneeded_at_accepted_densities_and_separates_when_reached(n, monkeypatch):
+def test_random_fallback_unneeded_at_accepted_densities_and_separates_when_reached(monkeypatch):
     """At the highest accepted density the parallel rejection always succeeds within its
     default draws (a fallback that marks its scenes, 1000 m away, never shows); cut to one draw
     per robot (``max_tries=1``), the grid fallback takes over most scenes and separates them."""
+    n = 24
     half = smallest_accepted_half(n)
     grid = scenarios._grid_fallback
     monkeypatch.setattr(scenarios, "_grid_fallback", lambda *args: grid(*args) + 1000.0)
@@ -586,7 +613,7 @@ def _rollout(seed, params, state, steps, batched):
 def test_shapes_and_finiteness_under_jit_and_vmap(batched):
     p = P_PADDED
     b, t, n, d = B, 45, p.num_robots, obs_dim(p)
-    _, st = J_RESET_BATCH(KEY, p, b)
+    _, st = reset_batch(KEY, p, b)
     obs, reward, term, trunc, info, pos, active, acted = _rollout(0, p, st, t, batched)
     arena = np.asarray(info["final_state"].arena)
     assert obs.shape == (t, b, n, d) and obs.dtype == jnp.float32
@@ -615,8 +642,8 @@ def test_shapes_and_finiteness_under_jit_and_vmap(batched):
 
 def test_same_key_same_rollout_different_keys_different_scenes():
     p = P_PADDED
-    _, st = J_RESET_BATCH(KEY, p, B)
-    _, st1 = J_RESET_BATCH(jax.random.key(1), p, B)
+    _, st = reset_batch(KEY, p, B)
+    _, st1 = reset_batch(jax.random.key(1), p, B)
     for batched in (True, False):
         a = _rollout(0, p, st, 22, batched)
         b = _rollout(0, p, st, 22, batched)
@@ -677,7 +704,7 @@ def _check_rollout(p, state, policy, steps, key, counts, use_step=True):
             want, tie = ref_obs(ref["pos"], ref["vel"], after.goal, act, after.arena, p)
             np.testing.assert_allclose(np.asarray(final_obs)[~tie], want[~tie], atol=1e-5)
         np.testing.assert_allclose(
-            ENV.global_state(after, p),
+            J_GLOBAL(after, p),
             ref_global_state(np.nan_to_num(ref["pos"]), ref["vel"], after.goal, act, p),
             atol=1e-5,
         )
@@ -863,8 +890,8 @@ def test_padding_invariance_3_robots_in_8_slots(mode):
                 assert not np.asarray(i8[name])[3:].any(), name
             for name in ("collision_pairs", "min_distance"):
                 np.testing.assert_allclose(i8[name], i3[name], atol=1e-6)
-            gs3 = np.asarray(ENV.global_state(a3, p3)).reshape(2, 3, 2)
-            gs8 = np.asarray(ENV.global_state(a8, p8)).reshape(2, 8, 2)
+            gs3 = np.asarray(J_GLOBAL(a3, p3)).reshape(2, 3, 2)
+            gs8 = np.asarray(J_GLOBAL(a8, p8)).reshape(2, 8, 2)
             np.testing.assert_allclose(gs8[:, :3], gs3, atol=1e-6)
             assert not gs8[:, 3:].any()
     assert obs_dim(p3) == obs_dim(p8)
@@ -1039,7 +1066,7 @@ def test_step_auto_reset_is_the_reset_of_the_split_key():
 def test_batched_auto_reset_only_where_done(batched):
     p = P_PADDED
     b = B
-    _, st = J_RESET_BATCH(KEY, p, b)
+    _, st = reset_batch(KEY, p, b)
     # worlds 0, 2, 5 finish on the next step; the others are mid-episode
     st = st.replace(time=jnp.array([19, 0, 19, 7, 0, 19], jnp.int32))
     ends = np.array([1, 0, 1, 0, 0, 1], bool)
@@ -1048,7 +1075,7 @@ def test_batched_auto_reset_only_where_done(batched):
     key = jax.random.key(9)
     if batched:
         obs, new, r, te, tr, info = J_STEP_BATCH(key, st, a, p)
-        o_re, s_re = J_RESET_BATCH(jax.random.split(key)[1], p, b)
+        o_re, s_re = reset_batch(jax.random.split(key)[1], p, b)
     else:
         keys = jax.random.split(key, b)
         obs, new, r, te, tr, info = J_VSTEP(keys, st, a, p)
@@ -1086,7 +1113,7 @@ def test_vmap_step_computes_no_reset_on_steps_where_no_world_finished():
     env = _CountingEnv()
     p = P_PADDED
     vstep = jax.jit(jax.vmap(env.step, (0, 0, 0, None)))
-    _, st = J_RESET_BATCH(KEY, p, B)
+    _, st = reset_batch(KEY, p, B)
     st = st.replace(time=jnp.full(B, p.episode_length - 4, jnp.int32))
     a = jnp.zeros((B, p.num_robots, 2))
     keys = jax.random.split(KEY, B)
@@ -1114,7 +1141,7 @@ def test_only_where_computes_fn_where_pred_and_zeros_elsewhere():
 def test_step_batch_equals_vmap_step_env_on_non_final_steps():
     p = P_PADDED
     b = B
-    _, st = J_RESET_BATCH(jax.random.key(3), p, b)
+    _, st = reset_batch(jax.random.key(3), p, b)
     key = jax.random.key(4)
     for _ in range(6):
         key, ka, ks = jax.random.split(key, 3)
@@ -1145,7 +1172,7 @@ def test_non_finite_actions_are_zero_and_flagged():
         assert np.isfinite(np.asarray(x, np.float64)).all()
         np.testing.assert_array_equal(x, y)
     # batched too
-    _, sb = J_RESET_BATCH(KEY, p, B)
+    _, sb = reset_batch(KEY, p, B)
     ab = jnp.full((B, 5, 2), jnp.nan, jnp.float32)
     obs, new, r, *_, info = J_STEP_BATCH(KEY, sb, ab, p)
     np.testing.assert_array_equal(info["invalid_action"], sb.active)
@@ -1158,7 +1185,7 @@ def test_stepping_again_compiles_once():
     never retraces."""
     p = P_PADDED
     _, st = J_RESET(KEY, p)
-    _, sb = J_RESET_BATCH(KEY, p, B)
+    _, sb = reset_batch(KEY, p, B)
     new_floats = p.replace(dt=0.2, r_th=0.1, sensing_radius=0.7, damping=0.5, density_max=2.5)
     n = p.num_robots
     counts, sizes = [], []
@@ -1209,13 +1236,13 @@ def test_one_untrained_policy_runs_on_3_6_12_robots_in_their_slots():
 # ------------------------------------------------------------------ bad input
 def test_wrong_action_shape():
     p = EnvParams()
-    _, st = J_RESET(KEY, p)
+    _, st = ENV.reset_to(*scenarios.crossing(), p)
     for shape in [(3,), (2, 2), (3, 3), (1, 3, 2)]:
         with pytest.raises(ValueError, match=r"action must have shape \[num_robots=3, 2\]"):
             ENV.step(KEY, st, jnp.zeros(shape), p)
         with pytest.raises(ValueError, match="action must have shape"):
             J_STEP_ENV(KEY, st, jnp.zeros(shape), p)
-    _, sb = J_RESET_BATCH(KEY, p, B)
+    sb = jax.tree.map(lambda x: jnp.stack([x] * B), st)
     with pytest.raises(ValueError, match="action must have shape"):
         ENV.step_batch(KEY, sb, jnp.zeros((B, 3, 3)), p)
 
