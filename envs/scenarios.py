@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs._ops import only_where, sq_length
+
 __all__ = [
     "SCENARIOS",
     "bilateral",
@@ -30,26 +32,105 @@ __all__ = [
     "scenario_arena",
 ]
 
+SEPARATION_SLACK = 1e-5
+"""Relative margin by which ``random`` keeps points farther apart than asked, so that the
+separation also holds when the float32 positions are measured in float64."""
+
+FIRST_ROUNDS = 4
+"""Rounds of ``random``'s parallel rejection whose candidates come from one draw up front (one
+draw is much cheaper than several); each later round draws its own, and runs only while some
+point is still too close."""
+
+
+def _too_close(pts: jax.Array, active: jax.Array, min_sep: jax.Array) -> jax.Array:
+    """``[..., N]`` bool: active point i of ``pts [..., N, 2]`` is closer than ``min_sep`` to an
+    active point of lower index."""
+    n = pts.shape[-2]
+    d2 = sq_length(pts[..., :, None, :] - pts[..., None, :, :])
+    lower = np.tril(np.ones((n, n), bool), -1)
+    close = (d2 < (min_sep * (1 + SEPARATION_SLACK)) ** 2) & lower & active[None, :]
+    return close.any(axis=-1) & active
+
+
+def _grid_fallback(
+    u: jax.Array, active: jax.Array, half: jax.Array, min_sep: jax.Array
+) -> jax.Array:
+    """``[N, 2]`` points on distinct cells of a square grid of cells at least ``min_sep`` wide:
+    the active ones are pairwise separated whenever the grid has a cell for each (the capacity
+    ``validate_params`` enforces guarantees it). The cells are consecutive (row-major, from a
+    random first cell), assigned to the robots in random order, each point jittered within its
+    cell's slack. ``u [3 N + 1]``: uniform numbers in [0, 1) for the order, the first cell and
+    the jitter."""
+    num = active.shape[0]
+    sep = min_sep * (1 + 2 * SEPARATION_SLACK)
+    m = jnp.maximum(jnp.floor(2 * half / sep), 1.0).astype(jnp.int32)  # cells per side
+    cell = 2 * half / m
+    # each robot's place in a random order of the active ones (ties to the lower index), so the
+    # active robots take ranks 0, 1, ... and distinct cells
+    order = jnp.where(active, u[:num], 2.0)
+    lower = np.arange(num)[None, :] < np.arange(num)[:, None]
+    rank = ((order[None, :] < order[:, None]) | ((order[None, :] == order[:, None]) & lower)).sum(1)
+    first = jnp.floor(u[num] * (m * m).astype(jnp.float32)).astype(jnp.int32)
+    idx = (first + rank) % (m * m)
+    centre = -half + cell * (jnp.stack([idx % m, idx // m], axis=-1) + 0.5)
+    slack = jnp.maximum(cell - sep, 0.0) / 2
+    return centre + (2 * u[num + 1 :].reshape(num, 2) - 1) * slack
+
 
 def _place_apart(
-    key: jax.Array, num: int, half: float, min_sep: float, max_tries: int
+    key: jax.Array,
+    sets: int,
+    active: jax.Array,
+    half: jax.Array,
+    min_sep: jax.Array,
+    max_tries: int,
 ) -> jax.Array:
-    """Places ``num`` points uniformly in ``[-half, half]^2``, pairwise at least ``min_sep`` apart.
+    """``[sets, N, 2]``: independent sets of points uniform in ``[-half, half]^2``, the
+    ``active`` ones of each set pairwise at least ``min_sep`` apart (inactive ones are drawn but
+    unconstrained).
 
-    Sequential rejection sampling with ``max_tries`` candidates per point drawn in one call
-    (static shapes, no while-loop); the first candidate that clears every placed point is taken.
-    If none does (only possible in very crowded arenas), the one farthest from them is taken.
+    Parallel rejection: every point is drawn at once; each round then redraws, uniformly and all
+    together, every active point closer than ``min_sep`` to an active point of lower index. So
+    point 0 is uniform and each later one uniform over the area clear of the points before it, as
+    in sequential placement. The first ``FIRST_ROUNDS`` rounds' candidates come from one draw;
+    later rounds run in a ``lax.while_loop`` only while some point is too close. If ``max_tries``
+    draws per point leave a conflict (not seen at the densities ``validate_params`` accepts), that
+    set is placed by ``_grid_fallback`` instead, which separates it whenever the grid holds it.
     """
-    cand = jax.random.uniform(key, (num, max_tries, 2), minval=-half, maxval=half)
-    placed = [cand[0, 0]]
-    for i in range(1, num):
-        prev = jnp.stack(placed)  # [i, 2]
-        d = jnp.linalg.norm(cand[i][:, None, :] - prev[None], axis=-1)  # [tries, i]
-        dmin = d.min(axis=1)
-        ok = dmin >= min_sep
-        idx = jnp.where(ok.any(), jnp.argmax(ok), jnp.argmax(dmin))
-        placed.append(cand[i, idx])
-    return jnp.stack(placed)
+    num = active.shape[0]
+    k_once, k_rounds = jax.random.split(key)
+    first = min(FIRST_ROUNDS, max_tries)
+    # One flat draw (far faster to run and to compile than several, or than a many-axis one,
+    # under vmap on CPU) for the first rounds' candidates and the grid fallback's numbers.
+    n_cand, n_grid = first * sets * num * 2, sets * (3 * num + 1)
+    u = jax.random.uniform(k_once, (n_cand + n_grid,))
+    cand = ((2 * u[:n_cand] - 1) * half).reshape(first, sets, num, 2)
+    grid_u = u[n_cand:].reshape(sets, 3 * num + 1)
+
+    def draw(k: jax.Array) -> jax.Array:
+        u = jax.random.uniform(k, (sets * num * 2,), minval=-half, maxval=half)
+        return u.reshape(sets, num, 2)
+
+    pts = cand[0]
+    bad = _too_close(pts, active, min_sep)  # [sets, N]
+    for r in range(1, first):
+        pts = jnp.where(bad[..., None], cand[r], pts)
+        bad = _too_close(pts, active, min_sep)
+
+    def redraw(carry):
+        i, pts, bad = carry
+        pts = jnp.where(bad[..., None], draw(jax.random.fold_in(k_rounds, i)), pts)
+        return i + 1, pts, _too_close(pts, active, min_sep)
+
+    _, pts, bad = jax.lax.while_loop(
+        lambda carry: carry[2].any() & (carry[0] < max_tries),
+        redraw,
+        (jnp.int32(first), pts, bad),
+    )
+    failed = bad.any(axis=-1)  # [sets]
+    grid_sets = jax.vmap(_grid_fallback, (0, None, None, None))
+    grid = only_where(failed.any(), lambda g: grid_sets(g, active, half, min_sep), grid_u)
+    return jnp.where(failed[:, None, None], grid, pts)
 
 
 def random(
@@ -58,16 +139,35 @@ def random(
     arena_half_size: float = 1.0,
     min_separation: float = 0.3,
     max_tries: int | None = None,
+    *,
+    active: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Starts and goals uniform in the arena; starts pairwise >= ``min_separation``, goals too.
 
-    ``max_tries`` candidates per robot (default ``16 + 4 * num_robots``).
+    Placed by parallel rejection (``_place_apart``): at most ``max_tries`` draws per robot
+    (default ``64 + 8 * num_robots``), then a grid placement that still separates them. Reliable
+    at every density ``EnvParams`` validation accepts (``placement_capacity``); a team that does
+    not fit the arena at all gets some pairs closer. ``active`` (``[num_robots]`` bool, default
+    all): only these robots are separated, the others are drawn but unconstrained (padded slots).
+    ``arena_half_size`` and ``min_separation`` may be traced; ``num_robots`` and ``max_tries`` are
+    static.
     """
+    if not isinstance(num_robots, int | np.integer) or num_robots < 1:
+        raise ValueError(f"random: num_robots must be an int >= 1, got {num_robots!r}")
     if max_tries is None:
-        max_tries = 16 + 4 * num_robots
-    ks, kg = jax.random.split(key)
-    starts = _place_apart(ks, num_robots, arena_half_size, min_separation, max_tries)
-    goals = _place_apart(kg, num_robots, arena_half_size, min_separation, max_tries)
+        max_tries = 64 + 8 * num_robots
+    if not isinstance(max_tries, int | np.integer) or max_tries < 1:
+        raise ValueError(f"random: max_tries must be an int >= 1, got {max_tries!r}")
+    if active is None:
+        active = jnp.ones((num_robots,), bool)
+    active = jnp.asarray(active, bool)
+    if active.shape != (num_robots,):
+        raise ValueError(
+            f"random: active must have shape [num_robots={num_robots}], got {list(active.shape)}"
+        )
+    half = jnp.asarray(arena_half_size, jnp.float32)
+    sep = jnp.asarray(min_separation, jnp.float32)
+    starts, goals = _place_apart(key, 2, active, half, sep, int(max_tries))
     return starts, goals
 
 
@@ -102,8 +202,16 @@ is "a smaller scenario scale to increase the difficulty")."""
 LANE_SPACING = 0.4
 """Metres between the rows of ``one_sided`` and ``bilateral`` (and between ``one_sided``'s
 columns); above ``safe_distance`` with room for jitter."""
+CIRCLE_SPACING = 0.45
+"""Metres between neighbours of a large ``circle_swap`` (straight line); 0.8 m radius circles of
+up to 11 robots are at least this sparse."""
 WALL_MARGIN = 0.2
 """Metres kept between a fixed scene's outermost robots and the walls."""
+JITTER_TOLERANCE = 0.05
+"""Largest ``jitter`` (metres, per axis) under which every fixed scene keeps its robots pairwise
+at least 0.3 m (the default ``safe_distance``) apart and inside its arena: grid neighbours stand
+``LANE_SPACING`` apart along an axis (0.4 - 2 * 0.05 = 0.3), circle neighbours ``CIRCLE_SPACING``
+apart in any direction (0.45 - 2 * sqrt(2) * 0.05 > 0.3)."""
 
 
 def density_arena(num_robots: int, density: float, minimum: float = 1.0) -> float:
@@ -127,9 +235,10 @@ def _max_rows(half: float) -> int:
 def one_sided(
     key: jax.Array | None = None, num_robots: int = 6, jitter: float = 0.0
 ) -> tuple[jax.Array, jax.Array]:
-    """All robots start in columns on the left and cross to the right side, goals in reversed
-    vertical order, so every pair of paths crosses (the paper's "all robots interact fully from
-    the same side to the other side").
+    """All robots start in columns on the left and cross to the right side, to the start grid
+    mirrored in reverse order, so most pairs of straight paths cross (every pair up to 4 robots,
+    12 of the 15 pairs for 6: the paper's "all robots interact fully from the same side to the
+    other side").
 
     The arena grows with the team at ``ONE_SIDED_DENSITY`` (``scenario_arena``): half-size
     ``max(1, sqrt(n / 1.5) / 2)``, i.e. 1.0 m up to 6 robots, 1.41 m for 12, 2.0 m for 24. Rows
@@ -183,8 +292,8 @@ def circle_swap(
 ) -> tuple[jax.Array, jax.Array]:
     """Robots evenly spaced on a circle swap to the antipodal point (symmetric at 0 jitter).
 
-    Default radius: 0.8 m, or larger for big teams so that neighbours stand ``LANE_SPACING``
-    apart on the circle (the arena grows with it, ``scenario_arena``).
+    Default radius: 0.8 m, or larger for big teams (12 and more) so that neighbours stand
+    ``CIRCLE_SPACING`` apart (the arena grows with it, ``scenario_arena``).
     """
     r = _circle_radius(num_robots) if radius is None else radius
     ang = 2 * jnp.pi * jnp.arange(num_robots) / num_robots
@@ -194,7 +303,9 @@ def circle_swap(
 
 
 def _circle_radius(num_robots: int) -> float:
-    return max(0.8, num_robots * LANE_SPACING / (2 * math.pi))
+    if num_robots < 2:
+        return 0.8
+    return max(0.8, CIRCLE_SPACING / (2 * math.sin(math.pi / num_robots)))
 
 
 SCENARIOS: dict[str, Callable[..., tuple[jax.Array, jax.Array]]] = {

@@ -19,6 +19,7 @@ import numpy as np
 from flax import struct
 
 from envs import scenarios as _scen
+from envs._ops import only_where, sq_length
 
 __all__ = [
     "OBS_MODES",
@@ -262,7 +263,13 @@ def validate_params(params: EnvParams) -> None:
 
 def validate_scene(starts: Any, goals: Any, params: EnvParams, arena: float | None = None) -> None:
     """Checks concrete starts/goals ``[n, 2]`` (n <= num_robots): finiteness, inside the arena
-    (``arena`` or ``params.arena_half_size``), pairwise separation."""
+    (``arena`` or ``params.arena_half_size``, itself positive and finite), pairwise separation
+    (``safe_distance``). A check whose arena or distance is traced is skipped."""
+    h = params.arena_half_size if arena is None else arena
+    if arena is not None and _concrete(arena):
+        a = np.asarray(arena, np.float64)
+        if a.shape != () or not (np.isfinite(a) and a > 0):
+            raise ValueError(f"arena must be a positive finite half-size, got {arena!r}")
     if not _concrete(starts) or not _concrete(goals):
         return
     n_slots = params.num_robots
@@ -277,21 +284,22 @@ def validate_scene(starts: Any, goals: Any, params: EnvParams, arena: float | No
         raise ValueError(
             f"goals must have the shape of starts {list(s.shape)}, got {list(g.shape)}"
         )
-    h = float(params.arena_half_size if arena is None else arena)
+    h = float(h) if _concrete(h) else None
+    sep = float(params.safe_distance) if _concrete(params.safe_distance) else None
     n = s.shape[0]
     for name, a in (("starts", s), ("goals", g)):
         bad = ~np.isfinite(a).all(axis=1)
         if bad.any():
             raise ValueError(f"{name}[{int(np.argmax(bad))}] is not finite: {a[np.argmax(bad)]}")
-        out = (np.abs(a) > h + 1e-9).any(axis=1)
+        out = (np.abs(a) > h + 1e-9).any(axis=1) if h is not None else np.zeros(n, bool)
         if out.any():
             i = int(np.argmax(out))
             raise ValueError(f"{name}[{i}] = {a[i].tolist()} is outside the arena [-{h}, {h}]^2")
-        if n > 1:
+        if n > 1 and sep is not None:
             d = np.linalg.norm(a[:, None] - a[None], axis=-1)
             d[np.eye(n, dtype=bool)] = np.inf
             i, j = np.unravel_index(np.argmin(d), d.shape)
-            if d[i, j] < float(params.safe_distance):
+            if d[i, j] < sep:
                 raise ValueError(
                     f"{name}[{i}] and {name}[{j}] are {d[i, j]:.3f} apart, closer than "
                     f"safe_distance={params.safe_distance}"
@@ -303,7 +311,7 @@ def pairwise_distance(pos: jax.Array, active: jax.Array) -> jax.Array:
     slot."""
     n = pos.shape[0]
     diff = pos[:, None, :] - pos[None, :, :]
-    d = jnp.sqrt(jnp.sum(diff**2, axis=-1) + jnp.eye(n))  # +eye keeps sqrt'(0) finite
+    d = jnp.sqrt(sq_length(diff) + jnp.eye(n))  # +eye keeps sqrt'(0) finite
     both = active[:, None] & active[None, :] & ~jnp.eye(n, dtype=bool)
     return jnp.where(both, d, jnp.inf)
 
@@ -336,16 +344,18 @@ class MultiRobotEnv:
         """A ``random`` scene of the training distribution: ``starts, goals [N, 2]``, the active
         mask ``[N]`` (the first ``n`` slots, ``n`` uniform in ``team_range``) and the arena ``h``.
         """
-        k_n, k_d, k_s = jax.random.split(key, 3)
+        k_team, k_scene = jax.random.split(key)
         lo, hi = params.team_range
         n_slots = params.num_robots
-        n = jax.random.randint(k_n, (), lo, hi + 1) if lo < hi else jnp.int32(hi)
-        density = jax.random.uniform(k_d, (), minval=params.density_min, maxval=params.density_max)
+        u = jax.random.uniform(k_team, (2,))
+        n = lo + jnp.minimum(jnp.floor(u[0] * (hi - lo + 1)).astype(jnp.int32), hi - lo)
+        density = params.density_min + u[1] * (params.density_max - params.density_min)
         h_density = jnp.sqrt(n.astype(jnp.float32) / jnp.maximum(density, 1e-6)) / 2
         h = jnp.where(params.density_max > 0, h_density, params.arena_half_size)
         h = h.astype(jnp.float32)
-        starts, goals = _scen.random(k_s, n_slots, h, params.safe_distance)
-        return starts, goals, jnp.arange(n_slots) < n, h
+        active = jnp.arange(n_slots) < n
+        starts, goals = _scen.random(k_scene, n_slots, h, params.safe_distance, active=active)
+        return starts, goals, active, h
 
     def reset(self, key: jax.Array, params: EnvParams) -> tuple[jax.Array, EnvState]:
         """A new scene of the training distribution (``sample_scene``), zero velocities."""
@@ -364,7 +374,7 @@ class MultiRobotEnv:
         the first ``n`` slots (the rest inactive), in the arena ``arena`` (default
         ``params.arena_half_size``). Validated when concrete."""
         validate_params(params)
-        validate_scene(starts, goals, params, None if not _concrete(arena) else arena)
+        validate_scene(starts, goals, params, arena)
         starts = jnp.asarray(starts, jnp.float32)
         goals = jnp.asarray(goals, jnp.float32)
         n, pad = starts.shape[0], params.num_robots - starts.shape[0]
@@ -409,7 +419,7 @@ class MultiRobotEnv:
         action = jnp.where(invalid[:, None] | ~state.active[:, None], 0.0, action)
         accel = jnp.clip(action, -1.0, 1.0) * params.max_accel
         vel = (1.0 - params.damping) * state.vel + accel * params.dt
-        speed = jnp.linalg.norm(vel, axis=-1, keepdims=True)
+        speed = jnp.sqrt(sq_length(vel))[:, None]
         vel = vel * jnp.minimum(1.0, params.max_speed / jnp.maximum(speed, 1e-12))
         pos = state.pos + vel * params.dt
         h = state.arena
@@ -418,23 +428,33 @@ class MultiRobotEnv:
         vel = jnp.where(hit_wall, 0.0, vel)
         new = state.replace(pos=pos, vel=vel, time=state.time + 1)
 
-        reward, info = self._reward(state, new, params)
+        dist = pairwise_distance(new.pos, new.active)  # [N, N], shared by reward and obs
+        reward, info = self._reward(state, new, params, dist)
         info["invalid_action"] = invalid
         all_reached = (info["reached"] | ~state.active).all()
         terminated = all_reached if params.terminate_on_success else jnp.zeros((), bool)
         truncated = (new.time >= params.episode_length) & ~terminated
-        return self.get_obs(new, params), new, reward, terminated, truncated, info
+        return self._observe(new, params, dist), new, reward, terminated, truncated, info
 
     def step(
         self, key: jax.Array, state: EnvState, action: jax.Array, params: EnvParams
     ) -> tuple[jax.Array, EnvState, jax.Array, jax.Array, jax.Array, dict[str, jax.Array]]:
-        """``step_env`` then, where the episode ended, a fresh ``reset`` (gymnax auto-reset)."""
-        k_step, k_reset = jax.random.split(key)
+        """``step_env`` then, where the episode ended, a fresh ``reset`` (gymnax auto-reset).
+
+        The fresh scene is ``reset(k_reset, params)`` with ``k_reset = jax.random.split(key)[1]``,
+        computed only when the episode has ended (``envs._ops.only_where``): under ``jax.vmap``
+        it is drawn, for the whole batch, on the steps where some world finished and skipped on
+        the others, so this per-world auto-reset costs about as much as ``step_batch``'s gated
+        one. (The key is split inside the gate too: ``step_env`` ignores its key, so unfinished
+        steps do no key hashing at all.)
+        """
+        k_step = jax.random.split(key)[0]
         obs, new, reward, terminated, truncated, info = self.step_env(k_step, state, action, params)
-        obs_re, state_re = self.reset(k_reset, params)
         done = terminated | truncated
         info["final_obs"] = obs
         info["final_state"] = new
+        fresh = lambda key: self.reset(jax.random.split(key)[1], params)
+        obs_re, state_re = only_where(done, fresh, key)
         state_out = jax.tree.map(lambda a, b: jnp.where(done, a, b), state_re, new)
         obs_out = jnp.where(done, obs_re, obs)
         return obs_out, state_out, reward, terminated, truncated, info
@@ -473,15 +493,14 @@ class MultiRobotEnv:
         return obs, new, reward, terminated, truncated, info
 
     def _reward(
-        self, old: EnvState, new: EnvState, params: EnvParams
+        self, old: EnvState, new: EnvState, params: EnvParams, dist: jax.Array
     ) -> tuple[jax.Array, dict[str, jax.Array]]:
-        """Eq. (13) per robot on the new state, cases in the paper's order (collision first when
-        ``goal_first`` is False); zero for inactive slots."""
-        d_goal = jnp.linalg.norm(new.pos - new.goal, axis=-1)
-        d_goal_old = jnp.linalg.norm(old.pos - old.goal, axis=-1)
+        """Eq. (13) per robot on the new state (``dist``: its ``pairwise_distance``), cases in the
+        paper's order (collision first when ``goal_first`` is False); zero for inactive slots."""
+        d_goal = jnp.sqrt(sq_length(new.pos - new.goal))
+        d_goal_old = jnp.sqrt(sq_length(old.pos - old.goal))
         act = new.active
         reached = (d_goal < params.goal_radius) & act
-        dist = pairwise_distance(new.pos, act)  # [N, N]
         margin = dist.min(axis=1) - params.safe_distance  # [N], +inf without active neighbours
         collide = (margin < 0) & act
         near = (margin >= 0) & (margin < params.r_th)
@@ -505,7 +524,7 @@ class MultiRobotEnv:
             "collisions": collide,  # [N] closer than safe_distance to some active robot now
             "collision_pairs": pair_collide.sum().astype(jnp.int32),  # [] pairs in collision
             "min_distance": dist.min(),  # [] smallest pairwise distance (inf below two robots)
-            "goal_distance": d_goal,  # [N]
+            "goal_distance": jnp.where(act, d_goal, 0.0),  # [N] (0 for inactive slots)
         }
         return reward.astype(jnp.float32), info
 
@@ -521,6 +540,10 @@ class MultiRobotEnv:
         code, own velocity, own absolute position, goal offset, the k neighbour slots,
         ``safe_distance`` (see ``obs_layout``).
         """
+        return self._observe(state, params, pairwise_distance(state.pos, state.active))
+
+    def _observe(self, state: EnvState, params: EnvParams, dist: jax.Array) -> jax.Array:
+        """``get_obs`` given the state's ``pairwise_distance`` ``dist [N, N]``."""
         n, k = params.num_robots, params.num_neighbors
         act = state.active
         parts = []
@@ -531,7 +554,7 @@ class MultiRobotEnv:
         if params.obs_mode == "paper":
             parts += [state.pos, goal_rel]
         else:
-            g = jnp.linalg.norm(goal_rel, axis=-1, keepdims=True)
+            g = jnp.sqrt(sq_length(goal_rel))[:, None]
             parts.append(goal_rel * jnp.minimum(1.0, params.goal_obs_clip / jnp.maximum(g, 1e-9)))
             h = state.arena
             walls = jnp.stack(
@@ -545,27 +568,29 @@ class MultiRobotEnv:
             )
             parts.append(jnp.minimum(walls, params.sensing_radius))
         if k:
-            parts.append(self._neighbor_slots(state, params).reshape(n, -1))
+            parts.append(self._neighbor_slots(state, params, dist).reshape(n, -1))
         parts.append(jnp.full((n, 1), params.safe_distance, jnp.float32))
         obs = jnp.concatenate([p.astype(jnp.float32) for p in parts], axis=-1)
         return jnp.where(act[:, None], obs, 0.0)
 
-    def _neighbor_slots(self, state: EnvState, params: EnvParams) -> jax.Array:
-        """``[N, k, width]``: the k nearest visible others of every slot, nearest first."""
+    def _neighbor_slots(self, state: EnvState, params: EnvParams, dist: jax.Array) -> jax.Array:
+        """``[N, k, width]``: the k nearest visible others of every slot, nearest first, from the
+        state's ``pairwise_distance`` ``dist``."""
         n, k = params.num_robots, params.num_neighbors
         width = _slot_width(params)
         kk = min(k, n - 1)
         if kk <= 0:
             return jnp.zeros((n, k, width), jnp.float32)
-        dist = pairwise_distance(state.pos, state.active)  # [N, N]
         neg, nbr = jax.lax.top_k(-dist, kk)  # [N, kk] nearest first
         visible = (-neg <= params.sensing_radius)[..., None]  # inf (inactive) is never visible
         fields = [state.pos[nbr] - state.pos[:, None, :]]
         if params.observe_neighbor_velocity:
             fields.append(state.vel[nbr] - state.vel[:, None, :])
         if params.observe_neighbor_gap:
-            fields.append(jnp.where(visible, -neg[..., None] - params.safe_distance, 0.0))
-        slot = jnp.concatenate(fields, axis=-1) * visible
+            fields.append(-neg[..., None] - params.safe_distance)
+        # a select, not a product: a slot picked for want of visible robots may be an inactive
+        # one, and those may hold any value (inf * 0 is nan)
+        slot = jnp.where(visible, jnp.concatenate(fields, axis=-1), 0.0)
         slot = jnp.concatenate([slot, visible.astype(slot.dtype)], axis=-1)
         return jnp.pad(slot, ((0, 0), (0, k - kk), (0, 0)))
 
