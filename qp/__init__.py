@@ -19,20 +19,25 @@ from qp.metrics import (
     path_length,
     trajectory_metrics,
 )
-from qp.options import METHODS, SOLVERS, SmoothOptions
-from qp.trajectory import SolveStatus, Trajectory
+from qp.options import METHODS, SOLVERS, SmoothOptions, SolverOptions, split_overrides
+from qp.trajectory import Reason, SolveStatus, Trajectory
+from qp.world import WorldModel
 
 __all__ = [
     "METHODS",
     "SOLVERS",
+    "Reason",
     "SmoothOptions",
     "SolveStatus",
+    "SolverOptions",
     "Trajectory",
+    "WorldModel",
     "cost_comfort",
     "cost_energy",
     "cost_smooth",
     "min_pairwise_distance",
     "path_length",
     "smooth",
+    "split_overrides",
     "trajectory_metrics",
 ]

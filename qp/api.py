@@ -12,10 +12,12 @@ import numpy as np
 
 from qp import corridor as _corridor
 from qp.minsnap import minsnap_coeffs, minsnap_map
-from qp.options import METHODS, SmoothOptions
+from qp.options import METHODS, SmoothOptions, SolverOptions, split_overrides
+from qp.separation import certify
 from qp.spline import cubic_spline_coeffs, polyline_coeffs
 from qp.structure import make_layout
-from qp.trajectory import SolveStatus, Trajectory
+from qp.trajectory import Reason, SolveStatus, Trajectory
+from qp.world import WorldModel
 
 __all__ = ["smooth"]
 
@@ -25,8 +27,7 @@ class _Spec:
     """Everything static about one call: the jit cache key."""
 
     method: str
-    step_durations: tuple[float, ...]
-    opts: SmoothOptions
+    corridor: _corridor.Static
 
 
 def _concrete(x: Any) -> bool:
@@ -34,12 +35,11 @@ def _concrete(x: Any) -> bool:
 
 
 def _validate(
-    waypoints: Any, dt: Any, method: str, boundary: dict[str, Any], opts: SmoothOptions
+    waypoints: Any, dt: Any, method: str, boundary: dict[str, Any]
 ) -> tuple[jax.Array, tuple[float, ...], dict[str, jax.Array]]:
     """Checks every argument before tracing; raises ``ValueError`` naming the bad one."""
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    opts.validate()
     w = jnp.asarray(waypoints)
     if not jnp.issubdtype(w.dtype, jnp.floating):
         w = w.astype(jnp.float32)
@@ -84,75 +84,98 @@ def smooth(
     dt: float | np.ndarray,
     method: str = "min_snap_corridor",
     *,
+    world: Any = None,
     start_vel: jax.Array | None = None,
     start_acc: jax.Array | None = None,
     end_vel: jax.Array | None = None,
     end_acc: jax.Array | None = None,
     options: SmoothOptions | None = None,
+    solver_options: SolverOptions | None = None,
     **option_overrides: Any,
 ) -> Trajectory:
     """Turns front-end waypoints into piecewise-polynomial trajectories.
 
     Args:
       waypoints: ``[..., n_waypoints, 2]`` positions, one every ``dt`` seconds; any leading dims
-        (robots, scenes) are batched. Differentiable (``jax.grad``) for every method.
+        are batched. With ``world``, axis -3 is the team (``[..., n_robots, n_waypoints, 2]``):
+        its robots are kept apart and their separation certified. Differentiable (``jax.grad``)
+        for every method.
       dt: seconds between consecutive waypoints: a scalar or ``[n_waypoints - 1]`` durations.
         Static (concrete): the time allocation fixes the problem structure.
       method: ``"polyline"`` (Table V's "Original Wpts"), ``"cubic_spline"``, ``"min_snap"``
-        (waypoints pinned, Eq. (16)-(18)) or ``"min_snap_corridor"`` (the paper's safety-zone QP,
-        Eq. (16)-(19)).
+        (waypoints pinned, Eq. (16)-(18)) or ``"min_snap_corridor"`` (the safety-zone QP,
+        Eq. (16)-(19), plus the world's rows with a world).
+      world: an ``envs.EnvParams`` (concrete): the plan must be drivable there (its dynamics,
+        speed cap and arena) and keep the team ``safe_distance`` apart. ``None``: the paper's QP.
       start_vel, start_acc, end_vel, end_acc: boundary states ``[..., 2]`` (default zero: start and
         stop at rest, as in Section IV-C).
-      options: a ``SmoothOptions``; keyword overrides (``half_length=0.05``, ``solver="boxosqp"``,
-        ...) are applied on top.
+      options: a ``SmoothOptions`` (the problem); solver_options: a ``SolverOptions``; keyword
+        overrides of either (``half_length=0.05``, ``solver="boxosqp"``, ...) go on top.
 
     Returns:
-      A ``Trajectory`` with ``coeffs [..., K, n+1, 2]``, ``durations [..., K]`` and ``status``.
-      ``min_snap_corridor`` falls back to ``min_snap`` (``status.fallback``) where the QP did not
-      converge, e.g. when the bounds make it infeasible (``status.infeasible``).
+      A ``Trajectory`` with ``coeffs [..., K, n+1, 2]``, ``durations [..., K]`` and ``status``
+      (``qp.SolveStatus``: ``converged``, ``feasible``, ``safe``, ``fallback`` and ``reason``, per
+      trajectory; ``status.per_scene()`` per team). Where the QP is not solved the solver's best
+      feasible point (else its least-violating one) is returned, flagged; never NaN.
 
     Raises:
       ValueError: naming the argument, for fewer than two waypoints, non-finite waypoints or
-        boundary states, non-positive or non-finite ``dt``, a bad option (order outside 5..7,
-        non-positive corridor size, ...) or an unknown method. Raised before tracing.
+        boundary states, non-positive or non-finite ``dt``, a bad or unknown option (order outside
+        5..7, non-positive corridor size, continuity 2, ...), an option that contradicts the
+        world (``speed_limit`` above its ``max_speed``, a negative ``separation_margin``, ...) or
+        an unknown method. Raised before tracing.
+      TypeError: for ``world``, ``options`` or ``solver_options`` of the wrong type.
     """
-    opts = options if options is not None else SmoothOptions()
-    if not isinstance(opts, SmoothOptions):
-        raise ValueError(f"options must be a SmoothOptions, got {type(opts).__name__}")
-    fields = {f.name for f in dataclasses.fields(SmoothOptions)}
-    for k in option_overrides:
-        if k not in fields:
-            raise ValueError(f"unknown option {k!r}; valid: {sorted(fields)}")
-    opts = dataclasses.replace(opts, **option_overrides)
+    opts, sopts = split_overrides(options, solver_options, **option_overrides)
+    wm = None if world is None else WorldModel.from_env(world)
+    opts.validate(wm)
     boundary = {
         "start_vel": start_vel,
         "start_acc": start_acc,
         "end_vel": end_vel,
         "end_acc": end_acc,
     }
-    w, steps, bc = _validate(waypoints, dt, method, boundary, opts)
-    return _smooth_core(_Spec(method, steps, opts), w, bc)
+    w, steps, bc = _validate(waypoints, dt, method, boundary)
+    team = int(w.shape[-3]) if wm is not None and w.ndim >= 3 else 1
+    st = _corridor.Static(steps, opts, sopts, wm, team)
+    return _smooth_core(_Spec(method, st), w, bc)
+
+
+def _finite_or(coeffs: jax.Array, other: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``coeffs`` where all of a trajectory is finite, else ``other``; and that mask ``[B]``."""
+    ok = jnp.all(jnp.isfinite(coeffs), axis=(-1, -2, -3))
+    return jnp.where(ok[:, None, None, None], coeffs, other), ok
+
+
+def _reason(cs: _corridor.CorridorStatus, tol: float, finite: jax.Array) -> jax.Array:
+    """``Reason`` of each corridor trajectory (the first that applies, in this order)."""
+    r = jnp.where(cs.infeasible, Reason.INFEASIBLE, Reason.MAX_ITER)
+    r = jnp.where(cs.converged, Reason.CONVERGED, r)
+    r = jnp.where(cs.fixed_violation > tol, Reason.FIXED_ROW, r)
+    return jnp.where(finite, r, Reason.NOT_FINITE).astype(jnp.int8)
 
 
 @functools.partial(jax.jit, static_argnums=0)
 def _smooth_core(spec: _Spec, waypoints: jax.Array, bc: dict[str, jax.Array]) -> Trajectory:
     """The traced part of ``smooth``; one compilation per (spec, shapes, dtype)."""
-    opts = spec.opts
-    lay = make_layout(spec.step_durations, opts.stride)
+    st = spec.corridor
+    opts = st.opts
+    lay = make_layout(st.step_durations, opts.stride)
     lead = waypoints.shape[:-2]
     p = waypoints.shape[-2]
     dtype = waypoints.dtype
     w = waypoints.reshape((-1, p, 2))  # [B, P, 2]
     b = w.shape[0]
+    team_poly = w.reshape((-1, st.team, p, 2)) if st.team > 1 else None  # [S, N, P, 2]
     extra = jnp.stack(
         [bc["start_vel"], bc["start_acc"], bc["end_vel"], bc["end_acc"]], axis=-2
     ).reshape((b, 4, 2))
     data = jnp.concatenate([w, extra], axis=1)  # [B, P+4, 2]
     kept = w[:, jnp.asarray(lay.kept, jnp.int32)]  # [B, K+1, 2]
-    cst = _corridor.Static(spec.step_durations, opts)
+    tol = st.solver.tol
 
     def min_snap() -> jax.Array:
-        lmap = minsnap_map(spec.step_durations, opts.order, opts.continuity, opts.stride)
+        lmap = minsnap_map(st.step_durations, opts.order, opts.continuity, opts.stride)
         off = w[:, :1, :]
         rel = jnp.concatenate([w - off, extra], axis=1)
         return minsnap_coeffs(lmap, rel).at[:, :, 0, :].add(off)
@@ -171,24 +194,43 @@ def _smooth_core(spec: _Spec, waypoints: jax.Array, bc: dict[str, jax.Array]) ->
     elif spec.method == "min_snap":
         coeffs = min_snap()
     else:
-        coeffs_qp, cs = _corridor.solve_corridor(cst, data)
-        ms = min_snap()
-        accept = cs.converged & jnp.isfinite(coeffs_qp).all(axis=(-1, -2, -3))
-        coeffs = jnp.where(accept[:, None, None, None], coeffs_qp, ms)
-        viol = _corridor.violation(cst, jax.lax.stop_gradient(coeffs), data)
+        coeffs, cs = _corridor.solve_corridor(st, data, team_poly)
+        coeffs, finite = _finite_or(coeffs, min_snap())
+    sg = jax.lax.stop_gradient
+    viol = _corridor.violation(st, sg(coeffs), data, team_poly)
+    lim = st.qp.limits
+    feasible = viol <= tol
+    if st.team > 1:
+        cap = jnp.where(feasible, lim.axis_accel * (1.0 + tol), jnp.inf) if lim.dynamics else None
+        cap = None if cap is None else cap.reshape(-1, st.team)
+        sep, _ = certify(
+            sg(coeffs).reshape((-1, st.team) + coeffs.shape[1:]), lay.durations,
+            _corridor.CERT_INTERVAL, cap,
+        )  # fmt: skip
+        sep = sep.reshape(b)
+    else:
+        sep = jnp.full((b,), jnp.inf, dtype)
+    safe_distance = lim.world.safe_distance if lim.world is not None else 0.0
+    if spec.method != "min_snap_corridor":
+        status = SolveStatus.closed_form(viol, tol, sep, safe_distance)
+    else:
+        reason = _reason(cs, tol, finite)
         status = SolveStatus(
-            converged=cs.converged,
+            converged=cs.converged & finite,
+            feasible=feasible,
+            safe=sep >= safe_distance,
+            fallback=~(cs.converged & finite),
+            reason=reason,
+            relaxed=cs.relaxed,
+            crowded=cs.crowded,
             iterations=cs.iterations,
             primal_residual=cs.primal_residual,
             dual_residual=cs.dual_residual,
             gap=cs.gap,
             max_violation=viol,
-            infeasible=cs.infeasible,
-            fallback=~accept,
+            infeasible=reason == Reason.INFEASIBLE,
+            min_separation=sep,
         )
-    if spec.method != "min_snap_corridor":
-        viol = _corridor.violation(cst, jax.lax.stop_gradient(coeffs), data)
-        status = SolveStatus.trivial((b,), viol)
     coeffs = coeffs.astype(dtype)
     durations = jnp.broadcast_to(jnp.asarray(lay.durations, dtype), (b, lay.num_segments))
     status = jax.tree.map(lambda a: a.reshape(lead + a.shape[1:]), status)

@@ -23,6 +23,8 @@ __all__ = [
     "MAX_ORDER",
     "MIN_ORDER",
     "basis",
+    "bernstein",
+    "eval_matrix",
     "evaluate_pieces",
     "falling",
     "snap_gram",
@@ -53,6 +55,17 @@ def basis(order: int, s: np.ndarray, derivative: int = 0) -> np.ndarray:
     return out
 
 
+def bernstein(degree: int) -> np.ndarray:
+    """``[degree+1, degree+1]``: monomial coefficients on ``s in [0, 1]`` -> Bernstein
+    coefficients, ``b_k = sum_{i<=k} C(k, i) / C(degree, i) a_i``. A polynomial lies in the convex
+    hull of its Bernstein coefficients on [0, 1], so bounds on them hold for every ``s``."""
+    m = np.zeros((degree + 1, degree + 1))
+    for k in range(degree + 1):
+        for i in range(k + 1):
+            m[k, i] = math.comb(k, i) / math.comb(degree, i)
+    return m
+
+
 def snap_gram(order: int, derivative: int = 4) -> np.ndarray:
     """``H_ij = int_0^1 (d^4 s^i/ds^4)(d^4 s^j/ds^4) ds``: ``[order + 1, order + 1]``.
 
@@ -66,6 +79,22 @@ def snap_gram(order: int, derivative: int = 4) -> np.ndarray:
         for j in range(d, n):
             h[i, j] = falling(i, d) * falling(j, d) / (i + j - 2 * d + 1)
     return h
+
+
+def eval_matrix(
+    durations: np.ndarray, t: np.ndarray, order: int, derivative: int = 0
+) -> np.ndarray:
+    """``[M, K, n+1]``: ``sum_ki E[m, k, i] c[k, i]`` is the ``derivative``-th time derivative at
+    ``t[m]`` of the piecewise polynomial with coefficients ``c [K, n+1]`` (numpy; times clamped to
+    the ends, a joint belongs to the later segment)."""
+    durations = np.asarray(durations, np.float64)
+    knots = np.concatenate([[0.0], np.cumsum(durations)])
+    tt = np.clip(np.asarray(t, np.float64), 0.0, knots[-1])
+    seg = np.clip(np.searchsorted(knots, tt, side="right") - 1, 0, durations.size - 1)
+    s = np.clip((tt - knots[seg]) / durations[seg], 0.0, 1.0)
+    out = np.zeros((tt.size, durations.size, order + 1))
+    out[np.arange(tt.size), seg] = basis(order, s, derivative) / durations[seg, None] ** derivative
+    return out
 
 
 def _locate(durations: jax.Array, t: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:

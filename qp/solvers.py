@@ -1,49 +1,56 @@
-"""Batched solvers for the scaled corridor QP, behind one small interface.
+"""Batched solvers for the scaled corridor QP of a trajectory (both axes), behind one interface.
 
-Every problem of a batch has the form (``qp.corridor`` builds it)
+Every problem of a batch has the form (``qp.corridor`` builds it; ``x = [x_0, x_1]`` the whitened
+free coefficients of the two axes, ``[2, nz]``)
 
-    minimize 1/2 |x|^2 + q^T x   subject to   l <= G x <= u,      G^T G = diag(lam),
+    minimize    1/2 |x|^2
+    subject to  lb_a <= G x_a <= ub_a                  axis rows ``[2, m]``,  G^T G = diag(lam)
+                n_jl . (G x_0, G x_1)_j >= c_jl        separation rows ``[J, L]`` on row j < J
 
-with ``G`` and ``lam`` shared by the whole batch and ``q, l, u`` per problem. A solver returns a
-``QPResult``: the primal ``x``, the slack ``w`` (``G x`` projected onto ``[l, u]``), the dual ``y``
-(OSQP's convention: ``y > 0`` on an active upper bound, ``y < 0`` on a lower one), the iteration
-count and ``dy``, the change of ``y`` over the last ``check_every`` iterations (the primal
-infeasibility certificate of OSQP, Stellato et al. 2020, Sec. 3.4).
+with ``G`` and ``lam`` shared by the whole batch and the bounds and normals per problem; the first
+``J`` rows of ``G`` are the positions at the sample times, so a separation row is a half-plane on
+the position at one time. Listing all rows one after the other gives the *virtual rows*
+``lo_v <= A x <= hi_v`` (``U = 2m + J L`` rows, ``A`` per problem): the form of BoxOSQP, C OSQP,
+polishing and the gradient. Duals follow OSQP (``x + A^T y = 0`` at the optimum; ``y > 0`` on an
+active upper bound, ``y < 0`` on a lower one).
 
-* ``admm``: OSQP's iteration (Stellato et al. 2020, Alg. 1) written for the batch. Because the
-  objective is ``|x|^2 / 2`` and ``G^T G`` is diagonal, the linear system of every step is diagonal
-  for *any* step size, so each problem adapts its own ``rho`` (OSQP's rule) at no factorization
-  cost. Runs in chunks of ``check_every`` steps; after each chunk ``polish`` tries to certify the
-  exact optimum from the current active-set guess, and the loop stops when every problem is done
-  (problems that are done are frozen). Not differentiated (``qp.corridor`` supplies the gradient).
-* ``boxosqp``: jaxopt's ``BoxOSQP`` on the same problem, one problem at a time under ``lax.map``
-  (or all at once under ``vmap``), then one ``polish``.
+* ``admm``: OSQP's iteration (Stellato et al. 2020, Alg. 1) for the batch with the constraint set
+  ``C`` of the slack ``w = G x`` written per sample time: an interval for every row, and for the
+  two position rows of one time the polygon box ∩ half-planes (``qp.polygon``, exact projection).
+  The matrix is ``G`` whatever the separation rows, so ``1 + sigma + rho G^T G`` stays diagonal:
+  every problem adapts its own ``rho`` at no factorization cost. Runs in chunks of
+  ``check_every`` steps; after each, a polish tries to certify the exact optimum, converged
+  problems are frozen, problems with OSQP's primal infeasibility certificate stop, and the best
+  feasible point seen so far is kept. Groups of ``chunk`` problems run one after the other
+  (``lax.map``), so a slow problem holds back only its group.
+* ``boxosqp``: jaxopt's ``BoxOSQP`` on the virtual rows (its infeasibility check on), problem by
+  problem under ``lax.map`` (or ``vmap``), then the same polish.
 
-Both are called with ``q = 0`` by ``qp.corridor`` (the particular solution is already the
-unconstrained optimum); ``q`` is kept so the interface is the general one.
+Neither is differentiated: ``qp.corridor.solve_qp`` supplies the gradient from the active set.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from qp.options import SmoothOptions
+from qp import polygon
+from qp.options import SolverOptions
 
 __all__ = [
     "QPResult",
+    "Rows",
     "active_set_solve",
-    "active_set_vjp",
+    "active_qr",
     "admm",
     "boxosqp",
-    "gap",
-    "infeasible",
+    "criteria",
     "polish",
-    "residuals",
+    "solve_upper",
+    "virtual",
 ]
 
 RHO_MIN, RHO_MAX = 1e-3, 1e4
@@ -51,75 +58,150 @@ RHO_MIN, RHO_MAX = 1e-3, 1e4
 RHO_ADAPT_RATIO = 5.0
 """OSQP's ``adaptive_rho_tolerance``: rho changes only when the suggested factor is this far
 from 1."""
+FREE = 1e6
+"""Upper bound of a separation row (row units): never binding."""
+W_MAX = 1e8
+"""Cap of the interior-point weights ``z / s`` (row units): keeps the float32 Newton matrix
+finite near convergence."""
+
+
+class Rows(NamedTuple):
+    """The bounds of a batch of problems (everything that changes per problem)."""
+
+    lb: jax.Array  # [B, 2, m] axis rows, row units
+    ub: jax.Array  # [B, 2, m]
+    normal: jax.Array  # [B, J, L, 2] unit normals of the separation rows (0: unused)
+    sep_lb: jax.Array  # [B, J, L] lower bounds of the separation rows (row units)
+    valid: jax.Array  # [B, J, L] bool: the separation row is used
 
 
 class QPResult(NamedTuple):
-    x: jax.Array  # [B, nz] primal
-    w: jax.Array  # [B, m] slack, in [l, u]
-    y: jax.Array  # [B, m] dual of l <= G x <= u
+    x: jax.Array  # [B, 2, nz] primal (the solution, or the fallback point where not converged)
+    y: jax.Array  # [B, U] duals of the virtual rows
     iterations: jax.Array  # [B] int32
-    dy: jax.Array  # [B, m] change of y over the last chunk (infeasibility certificate)
+    converged: jax.Array  # [B] bool: certified to tolerance
+    infeasible: jax.Array  # [B] bool: OSQP's primal infeasibility certificate held
+    fallback: jax.Array  # [B] int8: 0 the solution, 1 best feasible point seen, 2 least violation
+    primal: jax.Array  # [B] largest row violation of x (row units)
+    dual: jax.Array  # [B] relative dual residual of (x, the solver's duals)
+    gap: jax.Array  # [B] relative gap bound of (x, the solver's duals)
 
 
-def residuals(
-    g: jax.Array, q: jax.Array, x: jax.Array, w: jax.Array, y: jax.Array
-) -> tuple[jax.Array, jax.Array]:
-    """Primal ``|G x - w|_inf`` (row units) and dual ``|x + q + G^T y|_inf``, each ``[B]``."""
-    r_prim = jnp.max(jnp.abs(x @ g.T - w), axis=-1, initial=0.0)
-    r_dual = jnp.max(jnp.abs(x + q + y @ g), axis=-1)
-    return r_prim, r_dual
+class Virtual(NamedTuple):
+    """The virtual rows ``lo <= A x <= hi`` of a batch: ``A``'s row ``u`` is ``[coef_u0 G[base_u],
+    coef_u1 G[base_u]]``."""
+
+    lo: jax.Array  # [B, U]
+    hi: jax.Array  # [B, U]
+    coef: jax.Array  # [B, U, 2]
+    base: np.ndarray  # [U] row of G
 
 
-def gap(
-    g: jax.Array, q: jax.Array, lb: jax.Array, ub: jax.Array, x: jax.Array, y: jax.Array
-) -> jax.Array:
-    """Duality gap ``p(x) - d(y)`` of each problem, ``[B]`` (objective units, >= 0 at optimum).
+def virtual(rows: Rows) -> Virtual:
+    """The virtual rows of ``rows``: axis rows of axis 0, of axis 1, then the separation rows."""
+    b, _, m = rows.lb.shape
+    j, ll = rows.normal.shape[1:3]
+    dt = rows.lb.dtype
+    eye = jnp.eye(2, dtype=dt)
+    coef = jnp.concatenate(
+        [
+            jnp.broadcast_to(eye[:, None, :], (b, 2, m, 2)).reshape(b, 2 * m, 2),
+            rows.normal.reshape(b, j * ll, 2),
+        ],
+        1,
+    )
+    lo = jnp.concatenate([rows.lb.reshape(b, -1), rows.sep_lb.reshape(b, -1)], 1)
+    hi = jnp.concatenate([rows.ub.reshape(b, -1), jnp.full((b, j * ll), FREE, dt)], 1)
+    base = np.concatenate([np.arange(m), np.arange(m), np.repeat(np.arange(j), ll)])
+    return Virtual(lo=lo, hi=hi, coef=coef, base=base)
 
-    ``p(x) = |x|^2/2 + q^T x``; ``d(y) = -|q + G^T y|^2/2 - u^T max(y, 0) - l^T min(y, 0)``.
-    Where ``x`` is feasible, ``p(x) - p* <= gap``.
+
+def _axis_values(g: jax.Array, x: jax.Array) -> jax.Array:
+    """``G x_a`` for both axes: ``x [B, 2, nz]`` -> ``[B, 2, m]``."""
+    return jnp.einsum("ban,mn->bam", x, g)
+
+
+def _sep_values(normal: jax.Array, gx: jax.Array) -> jax.Array:
+    """Separation row values ``[B, J, L]`` from the axis values ``[B, 2, m]``."""
+    j = normal.shape[1]
+    return jnp.einsum("bjla,baj->bjl", normal, gx[:, :, :j])
+
+
+def values(g: jax.Array, rows: Rows, x: jax.Array) -> jax.Array:
+    """``A x``: every virtual row at ``x [B, 2, nz]``, ``[B, U]``."""
+    gx = _axis_values(g, x)
+    b = x.shape[0]
+    return jnp.concatenate([gx.reshape(b, -1), _sep_values(rows.normal, gx).reshape(b, -1)], 1)
+
+
+def combine(rows: Rows, y: jax.Array) -> jax.Array:
+    """Virtual duals ``[B, U]`` -> the dual of the slack ``G x`` ``[B, 2, m]``, so that
+    ``A^T y = G^T combine(y)`` per axis."""
+    b, _, m = rows.lb.shape
+    j, ll = rows.normal.shape[1:3]
+    y_ax = y[:, : 2 * m].reshape(b, 2, m)
+    y_sep = y[:, 2 * m :].reshape(b, j, ll)
+    return y_ax.at[:, :, :j].add(jnp.einsum("bjl,bjla->baj", y_sep, rows.normal))
+
+
+def _violation(vals: jax.Array, vr: Virtual) -> jax.Array:
+    """Largest violation of the virtual rows (row units), ``[B]``."""
+    return jnp.max(jnp.maximum(jnp.maximum(vr.lo - vals, vals - vr.hi), 0.0), -1)
+
+
+def criteria(
+    g: jax.Array, rows: Rows, vr: Virtual, x: jax.Array, y: jax.Array, j_half0: jax.Array, tol
+) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """Primal violation, relative dual residual, relative gap bound and ``done``, each ``[B]``.
+
+    ``x [B, 2, nz]``, ``y [B, U]`` virtual duals. The primal test is every row of ``x`` within
+    ``tol`` of its bounds; the dual one ``|x + A^T y|_inf <= tol max(1, |x|, |A^T y|)``. The gap
+    ``p(x) - d(y)`` equals ``sum_u y_u (bound_u - a_u x) + |x + A^T y|^2 / 2`` (bound: the one of
+    ``y_u``'s sign), so ``comp + |e|^2/2`` with ``comp = sum_u |y_u| |bound_u - a_u x|`` bounds
+    ``|p(x) - d(y)|`` from above, row by row, with no cancellation between rows or axes; it is
+    taken relative to half the snap cost ``J/2 = |x|^2/2 + j_half0``.
     """
-    p = 0.5 * jnp.sum(x * x, -1) + jnp.sum(q * x, -1)
-    r = q + y @ g
-    support = jnp.sum(ub * jnp.maximum(y, 0.0) + lb * jnp.minimum(y, 0.0), -1)
-    return p + 0.5 * jnp.sum(r * r, -1) + support
+    vals = values(g, rows, x)
+    rp = _violation(vals, vr)
+    aty = jnp.einsum("bam,mn->ban", combine(rows, y), g)
+    e = x + aty
+    flat = lambda a: a.reshape(a.shape[0], -1)
+    scale = jnp.maximum(
+        1.0, jnp.maximum(jnp.max(jnp.abs(flat(x)), -1), jnp.max(jnp.abs(flat(aty)), -1))
+    )
+    rd = jnp.max(jnp.abs(flat(e)), -1) / scale
+    bound = jnp.where(y > 0, vr.hi, vr.lo)
+    comp = jnp.sum(jnp.where(y != 0, jnp.abs(y) * jnp.abs(bound - vals), 0.0), -1)
+    j_half = 0.5 * jnp.sum(flat(x) ** 2, -1) + j_half0
+    rel_gap = (comp + 0.5 * jnp.sum(flat(e) ** 2, -1)) / jnp.maximum(j_half, 1e-9)
+    finite = jnp.all(jnp.isfinite(flat(x)), -1) & jnp.all(jnp.isfinite(y), -1)
+    done = (rp <= tol) & (rd <= tol) & (rel_gap <= tol) & finite
+    big = lambda a: jnp.where(jnp.isnan(a), jnp.inf, a)  # diverged duals: inf, never NaN
+    return big(rp), big(rd), big(rel_gap), done
 
 
-def infeasible(
-    g: jax.Array, lb: jax.Array, ub: jax.Array, dy: jax.Array, eps: float = 1e-3
-) -> jax.Array:
-    """OSQP's primal infeasibility certificate on ``dy``: ``[B]`` bool.
-
-    ``|G^T dy|_inf <= eps |dy|_inf`` and ``u^T max(dy, 0) + l^T min(dy, 0) < -eps |dy|_inf``.
-    """
-    norm = jnp.max(jnp.abs(dy), -1, initial=0.0)
-    safe = jnp.maximum(norm, 1e-30)[..., None]
-    d = dy / safe
-    at = jnp.max(jnp.abs(d @ g), -1)
-    lhs = jnp.sum(ub * jnp.maximum(d, 0.0) + lb * jnp.minimum(d, 0.0), -1)
-    return (norm > 1e-20) & (at <= eps) & (lhs < -eps)
+# ----------------------------------------------------------------------------- active set
 
 
-def _active_qr(
-    g: jax.Array, idx: jax.Array, mask: jax.Array
-) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """QR of ``G_A^T`` for the rows ``idx`` ``[B, k]`` (``mask == 0``: padding), in plain XLA ops.
+def active_qr(a: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """QR of ``A^T`` for the rows ``a [B, k, n]`` (``mask == 0``: padding), in plain XLA ops.
 
     Classical Gram-Schmidt with one re-orthogonalization (CGS2), column by column. Returns ``Q``
-    ``[B, nz, k]`` (padding and dependent columns zero), ``R`` ``[B, k, k]`` (their rows and columns
+    ``[B, n, k]`` (padding and dependent columns zero), ``R`` ``[B, k, k]`` (their rows and columns
     replaced by the identity) and the effective mask (``mask`` without rows that depend on earlier
-    ones), so ``Q Q^T`` projects on the row space of ``G_A`` and ``R^T Q^T = G_A`` on the kept rows.
-    QR, not the normal equations ``G_A G_A^T``, keeps float32 usable: the Gram matrix of the
-    active acceleration rows near a stop reaches a condition number of ~1e9. Not LAPACK: jaxlib's
-    batched LAPACK kernels (QR, triangular solve) deadlocked here on a 2-core CPU when two of them
-    ran concurrently at batch >= 128 (each blocks a pool thread waiting for its own batch tasks).
+    ones), so ``Q Q^T`` projects on the row space of ``A`` and ``R^T Q^T = A`` on the kept rows.
+    QR, not the normal equations ``A A^T``, keeps float32 usable: the Gram matrix of the active
+    acceleration rows near a stop reaches a condition number of ~1e9. Not LAPACK: jaxlib's batched
+    LAPACK kernels (QR, triangular solve) deadlocked here on a 2-core CPU when two of them ran
+    concurrently at batch >= 128 (each blocks a pool thread waiting for its own batch tasks).
     """
-    a = jnp.swapaxes(g[idx] * mask[..., None], -1, -2)  # [B, nz, k]
-    b, nz, k = a.shape
+    a = jnp.swapaxes(a * mask[..., None], -1, -2)  # [B, n, k]
+    b, n, k = a.shape
     eye = jnp.eye(k, dtype=a.dtype)
 
     def column(j, carry):
         qm, r, keep = carry
-        v = jax.lax.dynamic_index_in_dim(a, j, axis=2, keepdims=False)  # [B, nz]
+        v = jax.lax.dynamic_index_in_dim(a, j, axis=2, keepdims=False)  # [B, n]
         norm0 = jnp.linalg.norm(v, axis=-1)
         coef = jnp.zeros((b, k), a.dtype)
         for _ in range(2):  # Q's columns >= j are still zero
@@ -140,9 +222,9 @@ def _active_qr(
     return qm, r, keep * mask
 
 
-def _solve_upper(r: jax.Array, c: jax.Array, transpose: bool) -> jax.Array:
+def solve_upper(r: jax.Array, c: jax.Array, transpose: bool) -> jax.Array:
     """``R x = c`` (back substitution) or ``R^T x = c`` (forward), ``R`` ``[B, k, k]`` upper
-    triangular, ``c`` ``[B, k]``; plain XLA ops (see ``_active_qr``)."""
+    triangular, ``c`` ``[B, k]``; plain XLA ops (see ``active_qr``)."""
     k = r.shape[-1]
 
     def step(i, x):
@@ -154,244 +236,364 @@ def _solve_upper(r: jax.Array, c: jax.Array, transpose: bool) -> jax.Array:
     return jax.lax.fori_loop(0, k, step, jnp.zeros_like(c))
 
 
-def active_set_solve(
-    g: jax.Array, q: jax.Array, bnd: jax.Array, idx: jax.Array, mask: jax.Array
-) -> tuple[jax.Array, jax.Array]:
-    """Solves ``min |x|^2/2 + q^T x  s.t.  G_A x = b_A``: returns ``x`` ``[B, nz]`` and the
-    multipliers ``nu`` ``[B, k]`` (``x + q + G_A^T nu = 0``). ``bnd`` ``[B, k]``.
+def active_rows(g: jax.Array, vr: Virtual, idx: jax.Array) -> jax.Array:
+    """Rows ``idx [B, k]`` of the virtual matrix: ``[B, k, 2 nz]``."""
+    base = jnp.asarray(vr.base)[idx]  # [B, k]
+    coef = jnp.take_along_axis(vr.coef, idx[..., None], 1)  # [B, k, 2]
+    rows = coef[..., None] * g[base][:, :, None, :]  # [B, k, 2, nz]
+    return rows.reshape(rows.shape[0], rows.shape[1], -1)
 
-    With ``G_A^T = Q R``: ``x = -(I - Q Q^T) q + Q R^-T b_A`` and ``nu = -R^-1 (Q^T q + R^-T b_A)``.
-    Rows that depend on earlier ones get ``nu = 0`` (callers check feasibility)."""
-    qm, r, keep = _active_qr(g, idx, mask)
-    t = _solve_upper(r, bnd * keep, transpose=True)
-    qtq = jnp.einsum("bnk,bn->bk", qm, q)
-    x = -q + jnp.einsum("bnk,bk->bn", qm, qtq + t)
-    nu = -_solve_upper(r, qtq + t, transpose=False) * keep
+
+def active_set_solve(a: jax.Array, bnd: jax.Array, mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Solves ``min |x|^2/2  s.t.  A x = b``: ``x`` ``[B, n]`` and the multipliers ``nu`` ``[B, k]``
+    (``x + A^T nu = 0``); ``a [B, k, n]``, ``bnd [B, k]``. With ``A^T = Q R``: ``x = Q R^-T b``,
+    ``nu = -R^-1 R^-T b``. Rows that depend on earlier ones get ``nu = 0`` (callers check
+    feasibility)."""
+    qm, r, keep = active_qr(a, mask)
+    t = solve_upper(r, bnd * keep, transpose=True)
+    x = jnp.einsum("bnk,bk->bn", qm, t)
+    nu = -solve_upper(r, t, transpose=False) * keep
     return x, nu
 
 
-def active_set_vjp(
-    g: jax.Array, idx: jax.Array, mask: jax.Array, ct: jax.Array
-) -> tuple[jax.Array, jax.Array]:
-    """Reverse mode of ``active_set_solve`` in ``(q, b_A)`` for the cotangent ``ct`` of ``x``:
-    ``q_bar = -(I - Q Q^T) ct``, ``b_bar = R^-1 Q^T ct``."""
-    qm, r, keep = _active_qr(g, idx, mask)
-    qtc = jnp.einsum("bnk,bn->bk", qm, ct)
-    q_bar = -(ct - jnp.einsum("bnk,bk->bn", qm, qtc))
-    b_bar = _solve_upper(r, qtc, transpose=False) * keep
-    return q_bar, b_bar
-
-
-def polish_tolerance(opts: SmoothOptions, dtype: jnp.dtype) -> float:
+def polish_tolerance(tol: float, dtype: jnp.dtype) -> float:
     """Feasibility slack of an accepted polished point (row units): ``min(tol, 1e-4)`` in float32
-    (rounding of ``G x`` is ~1e-6 here), ``min(tol, 1e-8)`` in float64."""
-    return min(opts.tol, 1e-4 if jnp.dtype(dtype) == jnp.float32 else 1e-8)
+    (rounding of ``A x`` is ~1e-6 here), ``min(tol, 1e-8)`` in float64."""
+    return min(tol, 1e-4 if jnp.dtype(dtype) == jnp.float32 else 1e-8)
 
 
 def polish(
     g: jax.Array,
-    q: jax.Array,
-    lb: jax.Array,
-    ub: jax.Array,
-    w: jax.Array,
+    rows: Rows,
+    vr: Virtual,
     y: jax.Array,
     max_active: int,
     feas_tol: float,
-    refine: int = 16,
-    skip: jax.Array | None = None,
+    refine: int,
+    skip: jax.Array,
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """Solution polishing (OSQP's, Stellato et al. 2020 Sec. 4), batched, refined and certified.
 
-    Guesses the active set from ``(w, y)`` (lower if ``w - l < -y``, upper if ``u - w < y``) and
-    solves the equality-constrained KKT system on it (``active_set_solve``; at most ``max_active``
-    rows, a static size). Then, up to ``refine`` times (an active-set step), drops the row whose
-    multiplier is most wrong-signed or, if none, adds the most violated row, and solves again; the
-    loop stops once every problem not in ``skip`` is certified. A result is accepted only if it is
-    a KKT point: every row within ``feas_tol`` of its bounds and every multiplier of the right
-    sign, so an accepted point is the optimum (to rounding). Returns ``x, w, y, ok`` (``ok``
-    ``[B]``; where not ok the other values are meaningless).
+    The active set is guessed from the signs of the virtual duals ``y [B, U]`` (the ADMM slack
+    sits on a bound exactly where its dual is non-zero), and the equality-constrained KKT system on
+    it is solved (``active_set_solve``; at most ``max_active`` rows, a static size). Then, up to
+    ``refine`` times, the row whose multiplier is most wrong-signed is dropped or, if none, the
+    most violated row added, and the system solved again; the loop stops once every problem not
+    in ``skip`` is certified. A result is accepted only if it is a KKT point (every row within
+    ``feas_tol``, every multiplier of the right sign), so an accepted point is the optimum.
+    Returns ``x [B, 2, nz]``, ``y [B, U]``, ``ok [B]`` and ``feasible [B]`` (rows within
+    ``feas_tol``, whether or not certified optimal).
     """
-    b, m = lb.shape
-    k = min(max_active, m, g.shape[1])
-    rows = jnp.arange(b, dtype=jnp.int32)[:, None]
+    b, u_n = vr.lo.shape
+    nz = g.shape[1]
+    k = min(max_active, u_n, 2 * nz)
+    brow = jnp.arange(b, dtype=jnp.int32)[:, None]
+    dt = vr.lo.dtype
 
     def solve(up, lo):
         act = up | lo
         score, idx = jax.lax.top_k(jnp.where(act, 1.0 + jnp.abs(y), 0.0), k)  # [B, k]
-        mask = (score > 0).astype(q.dtype)
-        bnd = jnp.where(up, ub, lb)[rows, idx]  # [B, k]
-        x, nu = active_set_solve(g, q, bnd, idx, mask)
-        y_new = jnp.zeros_like(y).at[rows, idx].add(nu)
-        gx = x @ g.T
+        mask = (score > 0).astype(dt)
+        bnd = jnp.where(up, vr.hi, vr.lo)[brow, idx]
+        xf, nu = active_set_solve(active_rows(g, vr, idx), bnd, mask)
+        x = xf.reshape(b, 2, nz)
+        y_new = jnp.zeros_like(y).at[brow, idx].add(nu)
+        vals = values(g, rows, x)
         fits = jnp.sum(act, -1) <= k
         dual_ok = jnp.all(jnp.where(up, y_new >= 0, True) & jnp.where(lo, y_new <= 0, True), -1)
-        feas = jnp.all((gx <= ub + feas_tol) & (gx >= lb - feas_tol), -1)
-        ok = fits & dual_ok & feas & jnp.all(jnp.isfinite(x), -1)
-        w_new = jnp.where(up, ub, jnp.where(lo, lb, jnp.clip(gx, lb, ub)))
-        return x, w_new, y_new, ok, gx
+        feas = jnp.all((vals <= vr.hi + feas_tol) & (vals >= vr.lo - feas_tol), -1)
+        feas = feas & jnp.all(jnp.isfinite(xf), -1)
+        return x, y_new, fits & dual_ok & feas, feas, vals
 
-    up = (ub - w) < y
-    lo = (w - lb) < -y
-    x, w_out, y_out, ok, gx = solve(up, lo)
-
-    def step(_, c):
-        # One change per step (no cycling): drop the row with the most wrong-signed multiplier,
-        # or, if there is none, add the most violated row.
-        up, lo, y_cur, gx, x, w_out, y_out, ok = c
-        wrong = jnp.where(up, -y_cur, 0.0) + jnp.where(lo, y_cur, 0.0)  # > 0: wrong sign
-        viol = jnp.maximum(gx - ub, lb - gx)  # > 0: violated
-        has_wrong = jnp.max(wrong, -1) > 0
-        drop = jax.nn.one_hot(jnp.argmax(wrong, -1), m, dtype=bool) & has_wrong[:, None]
-        add = (
-            jax.nn.one_hot(jnp.argmax(viol, -1), m, dtype=bool)
-            & (~has_wrong & (jnp.max(viol, -1) > feas_tol))[:, None]
-        )
-        up = (up & ~drop) | (add & (gx > ub))
-        lo = (lo & ~drop) | (add & (gx < lb))
-        x2, w2, y2, ok2, gx = solve(up, lo)
-        take = (~ok)[:, None]
-        x, w_out, y_out = (jnp.where(take, a2, a) for a, a2 in ((x, x2), (w_out, w2), (y_out, y2)))
-        return up, lo, y2, gx, x, w_out, y_out, ok | ok2
-
-    skip = jnp.zeros((b,), bool) if skip is None else skip  # e.g. problems already solved
-
-    def cond(c):
-        return (c[0] < refine) & ~jnp.all(c[-1] | skip)
+    up, lo = y > 0, y < 0
+    x, y_out, ok, feas, vals = solve(up, lo)
 
     def body(c):
-        return (c[0] + 1,) + step(None, c[1:])
+        i, up, lo, y_cur, vals, x, y_out, ok, feas = c
+        # One change per step (no cycling): drop the row with the most wrong-signed multiplier,
+        # or, if there is none, add the most violated row.
+        wrong = jnp.where(up, -y_cur, 0.0) + jnp.where(lo, y_cur, 0.0)  # > 0: wrong sign
+        viol = jnp.maximum(vals - vr.hi, vr.lo - vals)  # > 0: violated
+        has_wrong = jnp.max(wrong, -1) > 0
+        drop = jax.nn.one_hot(jnp.argmax(wrong, -1), u_n, dtype=bool) & has_wrong[:, None]
+        add = (
+            jax.nn.one_hot(jnp.argmax(viol, -1), u_n, dtype=bool)
+            & (~has_wrong & (jnp.max(viol, -1) > feas_tol))[:, None]
+        )
+        up = (up & ~drop) | (add & (vals > vr.hi))
+        lo = (lo & ~drop) | (add & (vals < vr.lo))
+        x2, y2, ok2, feas2, vals = solve(up, lo)
+        take = ~ok
+        x = jnp.where(take[:, None, None], x2, x)
+        y_out = jnp.where(take[:, None], y2, y_out)
+        feas = jnp.where(take, feas2, feas)
+        return i + 1, up, lo, y2, vals, x, y_out, ok | ok2, feas
 
-    carry = (jnp.int32(0), up, lo, y_out, gx, x, w_out, y_out, ok)
-    *_, x, w_out, y_out, ok = jax.lax.while_loop(cond, body, carry)
-    return x, w_out, y_out, ok
+    def cond(c):
+        return (c[0] < refine) & ~jnp.all(c[7] | skip)
+
+    carry = (jnp.int32(0), up, lo, y_out, vals, x, y_out, ok, feas)
+    *_, x, y_out, ok, feas = jax.lax.while_loop(cond, body, carry)
+    return x, y_out, ok, feas
 
 
-def _admm_chunk(
-    g: jax.Array,
-    lam: jax.Array,
-    q: jax.Array,
-    lb: jax.Array,
-    ub: jax.Array,
-    carry: tuple[jax.Array, jax.Array, jax.Array],
-    rho: jax.Array,
-    steps: jax.Array | int,
-    opts: SmoothOptions,
-) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """``steps`` OSQP iterations; ``rho`` ``[B, 1]``. The x-update is diagonal (``G^T G``)."""
+# ----------------------------------------------------------------------------- ADMM
+
+
+class _Sets(NamedTuple):
+    """The constraint set of the slack, per problem: intervals, and polygons on the position rows
+    of every sample time (``Lt = 4 + L`` lines each)."""
+
+    lb: jax.Array  # [B, 2, m]
+    ub: jax.Array  # [B, 2, m]
+    a: jax.Array  # [B, J, Lt, 2]
+    c: jax.Array  # [B, J, Lt]
+    valid: jax.Array  # [B, J, Lt]
+
+
+def _sets(rows: Rows) -> _Sets:
+    j = rows.normal.shape[1]
+    lo = jnp.swapaxes(rows.lb[:, :, :j], 1, 2)  # [B, J, 2]
+    hi = jnp.swapaxes(rows.ub[:, :, :j], 1, 2)
+    a, c, valid = polygon.lines(lo, hi, rows.normal, rows.sep_lb, rows.valid)
+    return _Sets(rows.lb, rows.ub, a, c, valid)
+
+
+def _project(sets: _Sets, v: jax.Array, polygons: bool) -> tuple[jax.Array, jax.Array]:
+    """Projection of ``v [B, 2, m]`` onto the set; also the line multipliers ``[B, J, Lt]``."""
+    w = jnp.clip(v, sets.lb, sets.ub)
+    if not polygons:
+        return w, jnp.zeros(sets.c.shape, v.dtype)
+    j = sets.a.shape[1]
+    wp, lam = polygon.project(jnp.swapaxes(v[:, :, :j], 1, 2), sets.a, sets.c, sets.valid)
+    return w.at[:, :, :j].set(jnp.swapaxes(wp, 1, 2)), lam
+
+
+def _dual(rows: Rows, sets: _Sets, w: jax.Array, y: jax.Array, rho: jax.Array, polygons: bool):
+    """Virtual duals ``[B, U]`` of the ADMM state (slack ``w``, slack dual ``y``, ``[B, 2, m]``):
+    the multipliers of the projection ``w = P(w + y / rho)``."""
+    b = w.shape[0]
+    if not polygons:
+        return y.reshape(b, -1)
+    j = rows.normal.shape[1]
+    _, lam = _project(sets, w + y / rho, polygons)  # w - v = sum lam_c A_c
+    r = rho[:, :, 0]  # [B, 1]
+    y_box = jnp.stack([lam[..., 1] - lam[..., 0], lam[..., 3] - lam[..., 2]], 1) * r[..., None]
+    y_ax = y.at[:, :, :j].set(y_box)
+    y_sep = -lam[..., 4:] * r[..., None]  # [B, J, L]
+    return jnp.concatenate([y_ax.reshape(b, -1), y_sep.reshape(b, -1)], 1)
+
+
+def _infeasible(
+    g: jax.Array, sets: _Sets, dy: jax.Array, polygons: bool, eps: float = 1e-3
+) -> jax.Array:
+    """OSQP's primal infeasibility certificate on the change ``dy [B, 2, m]`` of the slack dual
+    over a chunk: ``|G^T dy| <= eps |dy|`` and ``support_C(dy) < -eps |dy|``, ``[B]`` bool."""
+    b = dy.shape[0]
+    norm = jnp.max(jnp.abs(dy.reshape(b, -1)), -1)
+    d = dy / jnp.maximum(norm, 1e-30)[:, None, None]
+    at = jnp.max(jnp.abs(jnp.einsum("bam,mn->ban", d, g).reshape(b, -1)), -1)
+    supp = sets.ub * jnp.maximum(d, 0.0) + sets.lb * jnp.minimum(d, 0.0)  # [B, 2, m]
+    if polygons:
+        j = sets.a.shape[1]
+        poly = polygon.support(jnp.swapaxes(d[:, :, :j], 1, 2), sets.a, sets.c, sets.valid)
+        total = jnp.sum(supp[:, :, j:], (1, 2)) + jnp.sum(poly, -1)
+    else:
+        total = jnp.sum(supp, (1, 2))
+    return (norm > 1e-20) & (at <= eps) & (total < -eps)
+
+
+def _admm_steps(g, lam, sets, carry, rho, steps, opts: SolverOptions, polygons: bool):
+    """``steps`` OSQP iterations; ``rho`` ``[B, 1, 1]``. The x-update is diagonal (``G^T G``)."""
     sigma, alpha = opts.sigma, opts.alpha
-    denom = 1.0 + sigma + rho * lam  # [B, nz]
+    denom = 1.0 + sigma + rho * lam  # [B, 1, nz]
 
     def step(_, c):
         x, w, y = c
-        xt = (sigma * x - q + (rho * w - y) @ g) / denom
-        wt = xt @ g.T
+        xt = (sigma * x + jnp.einsum("bam,mn->ban", rho * w - y, g)) / denom
+        wt = _axis_values(g, xt)
         x = alpha * xt + (1.0 - alpha) * x
         wh = alpha * wt + (1.0 - alpha) * w
         v = wh + y / rho
-        w = jnp.clip(v, lb, ub)
+        w, _ = _project(sets, v, polygons)
         y = rho * (v - w)  # exactly 0 on rows whose projection is inactive
         return x, w, y
 
     return jax.lax.fori_loop(0, steps, step, carry)
 
 
-def admm(
-    g: np.ndarray,
-    lam: np.ndarray,
-    q: jax.Array,
-    lb: jax.Array,
-    ub: jax.Array,
-    x0: jax.Array,
-    opts: SmoothOptions,
-    done_fn: Callable[[jax.Array, jax.Array, jax.Array], jax.Array],
-) -> QPResult:
-    """OSQP's ADMM for the whole batch with per-problem adaptive ``rho`` (see module doc).
+def _rho_update(g, x, w, y, rho, frozen):
+    """OSQP's step-size rule on relative residuals, per problem."""
+    b = x.shape[0]
+    flat = lambda a: a.reshape(b, -1)
+    gx = flat(_axis_values(g, x))
+    gty = flat(jnp.einsum("bam,mn->ban", y, g))
+    wf, xf = flat(w), flat(x)
+    rp = jnp.max(jnp.abs(gx - wf), -1) / jnp.maximum(
+        jnp.maximum(jnp.max(jnp.abs(gx), -1), jnp.max(jnp.abs(wf), -1)), 1e-30
+    )
+    rd = jnp.max(jnp.abs(xf + gty), -1) / jnp.maximum(
+        jnp.maximum(jnp.max(jnp.abs(xf), -1), jnp.max(jnp.abs(gty), -1)), 1e-30
+    )
+    factor = jnp.sqrt(rp / jnp.maximum(rd, 1e-30))
+    change = (factor > RHO_ADAPT_RATIO) | (factor < 1.0 / RHO_ADAPT_RATIO)
+    change = change & ~frozen & jnp.isfinite(factor)
+    new = jnp.clip(rho * factor[:, None, None], RHO_MIN, RHO_MAX)
+    return jnp.where(change[:, None, None], new, rho)
 
-    ``q, x0`` ``[B, nz]``, ``l, u`` ``[B, m]``; ``done_fn(x, w, y) -> [B]`` bool decides
-    convergence after each chunk (``qp.corridor`` passes its tolerance test).
-    """
-    dt = q.dtype
-    g = jnp.asarray(g, dt)
-    lam = jnp.asarray(lam, dt)
-    b = q.shape[0]
-    polish_rows = opts.polish_max_active
-    feas_tol = polish_tolerance(opts, dt)
+
+class _Best(NamedTuple):
+    """The best point seen per problem: lowest objective among the feasible ones, and the one
+    of least violation."""
+
+    x: jax.Array  # [B, 2, nz] best feasible
+    p: jax.Array  # [B] its objective (inf: none seen)
+    lv_x: jax.Array  # [B, 2, nz] least violation
+    lv: jax.Array  # [B] its violation
+
+
+def _track(best: _Best, x: jax.Array, viol: jax.Array, tol: float) -> _Best:
+    p = 0.5 * jnp.sum(x.reshape(x.shape[0], -1) ** 2, -1)
+    p = jnp.where(jnp.isfinite(p), p, jnp.inf)
+    better = (viol <= tol) & (p < best.p)
+    less = viol < best.lv
+    return _Best(
+        x=jnp.where(better[:, None, None], x, best.x),
+        p=jnp.where(better, p, best.p),
+        lv_x=jnp.where(less[:, None, None], x, best.lv_x),
+        lv=jnp.where(less, viol, best.lv),
+    )
+
+
+def _finish(g, rows, x, y, y_out, done, infeasible, best: _Best, iters, j_half0, tol) -> QPResult:
+    """The returned point (the solution, else the best feasible, else the least violating one),
+    ``y_out`` (duals for the gradient) and the residuals of the returned point with ``y``."""
+    has = jnp.isfinite(best.p)
+    pick = jnp.where(done, 0, jnp.where(has, 1, 2)).astype(jnp.int8)
+    out = jnp.where((pick == 0)[:, None, None], x, jnp.where(has[:, None, None], best.x, best.lv_x))
+    rp, rd, gap, _ = criteria(g, rows, virtual(rows), out, y, j_half0, tol)
+    return QPResult(out, y_out, iters, done, infeasible & ~done, pick, rp, rd, gap)
+
+
+def _admm_group(g, lam, rows: Rows, x0, j_half0, opts: SolverOptions) -> QPResult:
+    """ADMM on one group of problems (see the module doc)."""
+    dt = x0.dtype
+    b = x0.shape[0]
+    polygons = rows.normal.shape[2] > 0
+    vr = virtual(rows)
+    sets = _sets(rows)
+    feas_tol = polish_tolerance(opts.tol, dt)
     x = x0
-    w = jnp.clip(x @ g.T, lb, ub)
+    w, _ = _project(sets, _axis_values(g, x), polygons)
     y = jnp.zeros_like(w)
-    rho = jnp.full((b, 1), opts.rho, dt)
-    done = done_fn(x, w, y)
+    rho = jnp.full((b, 1, 1), opts.rho, dt)
+    yv = _dual(rows, sets, w, y, rho, polygons)
+    viol0 = _violation(values(g, rows, x), vr)
+    inf = jnp.full((b,), jnp.inf, dt)
+    best = _track(_Best(x, inf, x, inf), x, viol0, opts.tol)
+    done = criteria(g, rows, vr, x, yv, j_half0, opts.tol)[3]
+    infeas = jnp.zeros((b,), bool)
     iters = jnp.zeros((b,), jnp.int32)
-    state = (jnp.int32(0), x, w, y, rho, done, iters, jnp.zeros_like(w))
+    state = (jnp.int32(0), x, w, y, yv, rho, done, infeas, iters, best)
 
     def cond(s):
-        k, *_, done, _, _ = s
-        return (k < opts.max_iter) & ~jnp.all(done)
+        return (s[0] < opts.max_iter) & ~jnp.all(s[6] | s[7])
 
     def body(s):
-        k, x, w, y, rho, done, iters, dy = s
+        k, x, w, y, yv, rho, done, infeas, iters, best = s
+        stopped = done | infeas
         steps = jnp.minimum(jnp.int32(opts.check_every), jnp.int32(opts.max_iter) - k)
-        x1, w1, y1 = _admm_chunk(g, lam, q, lb, ub, (x, w, y), rho, steps, opts)
+        x1, w1, y1 = _admm_steps(g, lam, sets, (x, w, y), rho, steps, opts, polygons)
         k = k + steps
-        keep = done[:, None]
-        dy = jnp.where(keep, dy, y1 - y)
+        new_infeas = _infeasible(g, sets, y1 - y, polygons) & ~stopped
+        keep = stopped[:, None, None]
         x, w, y = (jnp.where(keep, a, a1) for a, a1 in ((x, x1), (w, w1), (y, y1)))
-        iters = jnp.where(done, iters, k)
-        if polish_rows:
-            xp, wp, yp, ok = polish(
-                g, q, lb, ub, w, y, polish_rows, feas_tol, opts.polish_refine, skip=done
-            )
-            ok = ok & ~done & done_fn(xp, wp, yp)
-            keep = ok[:, None]
-            x, w, y = (jnp.where(keep, a1, a) for a, a1 in ((x, xp), (w, wp), (y, yp)))
-            dy = jnp.where(keep, 0.0, dy)
-            done = done | ok
-        done = done | done_fn(x, w, y)
-        # OSQP's step-size rule on relative residuals, per problem.
-        gx = x @ g.T
-        gty = y @ g
-        rp = jnp.max(jnp.abs(gx - w), -1, initial=0.0) / jnp.maximum(
-            jnp.maximum(
-                jnp.max(jnp.abs(gx), -1, initial=0.0), jnp.max(jnp.abs(w), -1, initial=0.0)
-            ),
-            1e-30,
-        )
-        rd = jnp.max(jnp.abs(x + q + gty), -1) / jnp.maximum(
-            jnp.maximum(jnp.max(jnp.abs(x), -1), jnp.max(jnp.abs(gty), -1, initial=0.0)),
-            jnp.maximum(jnp.max(jnp.abs(q), -1), 1e-30),
-        )
-        factor = jnp.sqrt(rp / jnp.maximum(rd, 1e-30))
-        change = (factor > RHO_ADAPT_RATIO) | (factor < 1.0 / RHO_ADAPT_RATIO)
-        change = change & ~done & jnp.isfinite(factor)
-        rho = jnp.where(change[:, None], jnp.clip(rho * factor[:, None], RHO_MIN, RHO_MAX), rho)
-        return k, x, w, y, rho, done, iters, dy
+        yv = jnp.where(stopped[:, None], yv, _dual(rows, sets, w, y, rho, polygons))
+        iters = jnp.where(stopped, iters, k)
+        ok = criteria(g, rows, vr, x, yv, j_half0, opts.tol)[3] & ~stopped
+        best = _track(best, x, _violation(values(g, rows, x), vr), opts.tol)
+        if opts.polish_max_active:
+            xp, yp, okp, feas = polish(
+                g, rows, vr, yv, opts.polish_max_active, feas_tol, opts.polish_refine,
+                skip=stopped | ok,
+            )  # fmt: skip
+            okp = okp & ~stopped & ~ok & criteria(g, rows, vr, xp, yp, j_half0, opts.tol)[3]
+            viol_p = jnp.where(feas, 0.0, jnp.inf)
+            best = _track(best, xp, viol_p, opts.tol)
+            take = okp[:, None, None]
+            x = jnp.where(take, xp, x)
+            yv = jnp.where(okp[:, None], yp, yv)
+            w = jnp.where(take, _project(sets, _axis_values(g, xp), polygons)[0], w)
+            y = jnp.where(take, combine(rows, yp), y)
+            ok = ok | okp
+        done = done | ok
+        infeas = infeas | (new_infeas & ~done)
+        rho = _rho_update(g, x, w, y, rho, done | infeas)
+        return k, x, w, y, yv, rho, done, infeas, iters, best
 
-    _, x, w, y, _, _, iters, dy = jax.lax.while_loop(cond, body, state)
-    return QPResult(x=x, w=w, y=y, iterations=iters, dy=dy)
+    _, x, _, _, yv, _, done, infeas, iters, best = jax.lax.while_loop(cond, body, state)
+    return _finish(g, rows, x, yv, yv, done, infeas, best, iters, j_half0, opts.tol)
+
+
+def _grouped(fn, size: int, *args):
+    """Runs ``fn`` on groups of ``size`` problems (``lax.map``; the last group padded by repeating
+    its last problem) and stitches the results; ``size = 0`` or ``>= B``: one call."""
+    b = jax.tree.leaves(args)[0].shape[0]
+    if size == 0 or size >= b:
+        return fn(*args)
+    n_groups = -(-b // size)
+    pad = n_groups * size - b
+
+    def split(a):
+        a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, 0)], 0) if pad else a
+        return a.reshape((n_groups, size) + a.shape[1:])
+
+    out = jax.lax.map(lambda a: fn(*a), jax.tree.map(split, args))
+    return jax.tree.map(lambda a: a.reshape((n_groups * size,) + a.shape[2:])[:b], out)
+
+
+def admm(
+    g: np.ndarray, lam: np.ndarray, rows: Rows, x0: jax.Array, j_half0: jax.Array,
+    opts: SolverOptions,
+) -> QPResult:  # fmt: skip
+    """The batched ADMM (module doc): ``x0 [B, 2, nz]`` warm start, ``j_half0 [B]`` half the snap
+    cost at ``x = 0`` (for the relative gap)."""
+    dt = x0.dtype
+    gj, lj = jnp.asarray(g, dt), jnp.asarray(lam, dt)
+    return _grouped(
+        lambda r, x, j: _admm_group(gj, lj, r, x, j, opts), opts.chunk, rows, x0, j_half0
+    )
+
+
+# ----------------------------------------------------------------------------- BoxOSQP
+
+
+def explicit_matrix(g: jax.Array, normal: jax.Array) -> jax.Array:
+    """The virtual matrix of one problem, ``[U, 2 nz]``: ``blockdiag(G, G)`` then the separation
+    rows (``normal [J, L, 2]``)."""
+    m, nz = g.shape
+    z = jnp.zeros_like(g)
+    top = jnp.concatenate([jnp.concatenate([g, z], 1), jnp.concatenate([z, g], 1)], 0)
+    j, ll = normal.shape[:2]
+    sep = normal[..., None] * g[:j][:, None, None, :]  # [J, L, 2, nz]
+    return jnp.concatenate([top, sep.reshape(j * ll, 2 * nz)], 0)
 
 
 def boxosqp(
-    g: np.ndarray,
-    lam: np.ndarray,
-    q: jax.Array,
-    lb: jax.Array,
-    ub: jax.Array,
-    x0: jax.Array,
-    opts: SmoothOptions,
+    g: np.ndarray, rows: Rows, x0: jax.Array, j_half0: jax.Array, opts: SolverOptions
 ) -> QPResult:
-    """jaxopt ``BoxOSQP`` on each problem (``eq_qp_solve`` and ``stepsize_updates_frequency`` from
-    the options, tolerance ``tol``, at most ``max_iter`` iterations), warm-started at ``x0``.
-
-    ``dy`` comes from ``check_every`` further iterations of ``admm``'s step from BoxOSQP's
-    final point, so that the infeasibility flag means the same for both solvers; the result is then
-    polished (``polish``) as ``admm``'s are.
-    """
+    """jaxopt ``BoxOSQP`` on each problem's virtual rows (``eq_qp_solve`` and
+    ``stepsize_updates_frequency`` from the options, tolerance ``tol``, at most ``max_iter``
+    iterations, its primal infeasibility check on), warm-started at ``x0``, then polished as
+    ``admm``'s results are. The best feasible of the warm start, BoxOSQP's point and the polished
+    point is kept where the problem is not certified."""
     from jaxopt import BoxOSQP
     from jaxopt.base import KKTSolution
 
-    dt = q.dtype
+    dt = x0.dtype
     gj = jnp.asarray(g, dt)
-    eye = jnp.eye(g.shape[1], dtype=dt)
+    b, _, nz = x0.shape
+    vr = virtual(rows)
     solver = BoxOSQP(
         eq_qp_solve=opts.boxosqp_eq_qp_solve,
         stepsize_updates_frequency=opts.boxosqp_stepsize_updates_frequency,
@@ -400,41 +602,209 @@ def boxosqp(
         rho_start=opts.rho,
         sigma=opts.sigma,
         momentum=opts.alpha,
+        check_primal_dual_infeasability=True,
         implicit_diff=False,
         jit=True,
     )
+    eye = jnp.eye(2 * nz, dtype=dt)
 
     def one(args):
-        qi, li, ui, xi = args
-        wi = jnp.clip(gj @ xi, li, ui)
-        init = KKTSolution(primal=(xi, wi), dual_eq=jnp.zeros_like(wi), dual_ineq=None)
-        sol, st = solver.run(init, params_obj=(eye, qi), params_eq=gj, params_ineq=(li, ui))
-        x, w = sol.primal
-        return x, w, sol.dual_eq, jnp.asarray(st.iter_num, jnp.int32)
-
-    args = (q, lb, ub, x0)
-    if opts.boxosqp_batch == "vmap":
-        x, w, y, iters = jax.vmap(one)(args)
-    else:
-        x, w, y, iters = jax.lax.map(one, args)
-    rho = jnp.full((q.shape[0], 1), opts.rho, dt)
-    _, _, y1 = _admm_chunk(
-        gj, jnp.asarray(lam, dt), q, lb, ub, (x, w, y), rho, opts.check_every, opts
-    )
-    dy = y1 - y
-    if opts.polish_max_active:
-        xp, wp, yp, ok = polish(
-            gj,
-            q,
-            lb,
-            ub,
-            w,
-            y,
-            opts.polish_max_active,
-            polish_tolerance(opts, dt),
-            opts.polish_refine,
+        normal, lo, hi, xi = args
+        a = explicit_matrix(gj, normal)
+        xf = xi.reshape(-1)
+        zi = jnp.clip(a @ xf, lo, hi)
+        init = KKTSolution(primal=(xf, zi), dual_eq=jnp.zeros_like(zi), dual_ineq=None)
+        sol, st = solver.run(
+            init, params_obj=(eye, jnp.zeros_like(xf)), params_eq=a, params_ineq=(lo, hi)
         )
-        keep = ok[:, None]
-        x, w, y = (jnp.where(keep, a1, a) for a, a1 in ((x, xp), (w, wp), (y, yp)))
-        dy = jnp.where(keep, 0.0, dy)
-    return QPResult(x=x, w=w, y=y, iterations=iters, dy=dy)
+        infeas = st.status == BoxOSQP.PRIMAL_INFEASIBLE
+        return (
+            sol.primal[0].reshape(2, nz),
+            sol.dual_eq,
+            jnp.asarray(st.iter_num, jnp.int32),
+            infeas,
+        )
+
+    args = (rows.normal, vr.lo, vr.hi, x0)
+    run = jax.vmap(one) if opts.boxosqp_batch == "vmap" else lambda a: jax.lax.map(one, a)
+    x, y, iters, infeas = run(args)
+    inf = jnp.full((b,), jnp.inf, dt)
+    best = _track(_Best(x0, inf, x0, inf), x0, _violation(values(gj, rows, x0), vr), opts.tol)
+    best = _track(best, x, _violation(values(gj, rows, x), vr), opts.tol)
+    done = criteria(gj, rows, vr, x, y, j_half0, opts.tol)[3]
+    if opts.polish_max_active:
+        feas_tol = polish_tolerance(opts.tol, dt)
+        xp, yp, okp, feas = polish(
+            gj, rows, vr, y, opts.polish_max_active, feas_tol, opts.polish_refine, skip=done
+        )
+        okp = okp & ~done & criteria(gj, rows, vr, xp, yp, j_half0, opts.tol)[3]
+        best = _track(best, xp, jnp.where(feas, 0.0, jnp.inf), opts.tol)
+        x = jnp.where(okp[:, None, None], xp, x)
+        y = jnp.where(okp[:, None], yp, y)
+        done = done | okp
+    return _finish(gj, rows, x, y, y, done, infeas, best, iters, j_half0, opts.tol)
+
+
+# ----------------------------------------------------------------------------- interior point
+
+
+def _newton_matrix(g: jax.Array, rows: Rows, omega: jax.Array, joint: bool) -> jax.Array:
+    """``I + A^T diag(omega) A``: ``[B, 2 nz, 2 nz]`` (``joint``) or per axis ``[B, 2, nz, nz]``.
+
+    A separation row on the position row j adds ``omega n n^T`` to the 2x2 axis block of that row,
+    so every row of ``G`` carries three weights (xx, yy, xy) and the matrix is three weighted
+    Gram matrices of ``G``.
+    """
+    b, _, m = rows.lb.shape
+    j, ll = rows.normal.shape[1:3]
+    nz = g.shape[1]
+    w_ax = omega[:, : 2 * m].reshape(b, 2, m)
+    eye = jnp.eye(nz, dtype=g.dtype)
+    if not joint:
+        return eye + jnp.einsum("bam,mn,mk->bank", w_ax, g, g)
+    w_sep = omega[:, 2 * m :].reshape(b, j, ll)
+    nn = jnp.einsum("bjl,bjla,bjlc->bjac", w_sep, rows.normal, rows.normal)  # [B, J, 2, 2]
+    diag = w_ax.at[:, 0, :j].add(nn[..., 0, 0]).at[:, 1, :j].add(nn[..., 1, 1])
+    kaa = eye + jnp.einsum("bam,mn,mk->bank", diag, g, g)  # [B, 2, nz, nz]
+    gp = g[:j]
+    k01 = jnp.einsum("bj,jn,jk->bnk", nn[..., 0, 1], gp, gp)
+    top = jnp.concatenate([kaa[:, 0], k01], -1)
+    bottom = jnp.concatenate([jnp.swapaxes(k01, -1, -2), kaa[:, 1]], -1)
+    return jnp.concatenate([top, bottom], -2)
+
+
+def _adjoint(g: jax.Array, rows: Rows, v: jax.Array) -> jax.Array:
+    """``A^T v`` for virtual-row vectors ``v [B, U]``: ``[B, 2, nz]``."""
+    return jnp.einsum("bam,mn->ban", combine(rows, v), g)
+
+
+def _max_step(v: jax.Array, dv: jax.Array, mask: jax.Array) -> jax.Array:
+    """Largest ``t <= 1`` with ``v + t dv >= 0`` on ``mask``, ``[B]``."""
+    ratio = jnp.where(mask & (dv < 0), -v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
+    return jnp.minimum(1.0, jnp.min(ratio, -1))
+
+
+def _ipm_group(g, rows: Rows, x0, j_half0, opts: SolverOptions) -> QPResult:
+    """Mehrotra predictor-corrector on one group of problems (see ``ipm``)."""
+    from qp import dense
+
+    dt = x0.dtype
+    b, _, nz = x0.shape
+    joint = rows.normal.shape[2] > 0
+    vr = virtual(rows)
+    has_lo = vr.lo > -0.5 * FREE
+    has_hi = vr.hi < 0.5 * FREE
+    n_sides = jnp.maximum(jnp.sum(has_lo, -1) + jnp.sum(has_hi, -1), 1).astype(dt)
+    x = jnp.zeros_like(x0)
+    v = values(g, rows, x)
+    s_l = jnp.where(has_lo, jnp.maximum(v - vr.lo, 1.0), 1.0)
+    s_u = jnp.where(has_hi, jnp.maximum(vr.hi - v, 1.0), 1.0)
+    z_l = has_lo.astype(dt)
+    z_u = has_hi.astype(dt)
+    inf = jnp.full((b,), jnp.inf, dt)
+    best = _track(_Best(x0, inf, x0, inf), x0, _violation(values(g, rows, x0), vr), opts.tol)
+    done = jnp.zeros((b,), bool)
+    infeas = jnp.zeros((b,), bool)
+    iters = jnp.zeros((b,), jnp.int32)
+
+    def solve_newton(factor, rhs):
+        if joint:
+            return dense.solve(factor, rhs.reshape(b, -1)).reshape(b, 2, nz)
+        return dense.solve(factor, rhs.reshape(b * 2, nz)).reshape(b, 2, nz)
+
+    def direction(factor, w_l, w_u, r_d, r_l, r_u, rc_l, rc_u, s_l, s_u):
+        c = -rc_u / s_u - w_u * r_u + rc_l / s_l + w_l * r_l  # [B, U]
+        dx = solve_newton(factor, -r_d - _adjoint(g, rows, c))
+        adx = values(g, rows, dx)
+        ds_l = jnp.where(has_lo, adx + r_l, 0.0)
+        ds_u = jnp.where(has_hi, -adx + r_u, 0.0)
+        dz_l = jnp.where(has_lo, -rc_l / s_l - w_l * ds_l, 0.0)
+        dz_u = jnp.where(has_hi, -rc_u / s_u - w_u * ds_u, 0.0)
+        return dx, ds_l, ds_u, dz_l, dz_u
+
+    def body(state):
+        k, x, s_l, s_u, z_l, z_u, done, infeas, stalled, iters, best = state
+        stopped = done | infeas | stalled
+        v = values(g, rows, x)
+        r_d = x + _adjoint(g, rows, z_u - z_l)
+        r_l = jnp.where(has_lo, v - vr.lo - s_l, 0.0)
+        r_u = jnp.where(has_hi, vr.hi - v - s_u, 0.0)
+        mu = (jnp.sum(s_l * z_l, -1) + jnp.sum(s_u * z_u, -1)) / n_sides  # [B]
+        w_l = jnp.where(has_lo, jnp.minimum(z_l / s_l, W_MAX), 0.0)
+        w_u = jnp.where(has_hi, jnp.minimum(z_u / s_u, W_MAX), 0.0)
+        k_mat = _newton_matrix(g, rows, w_l + w_u, joint)
+        factor = dense.cholesky(k_mat if joint else k_mat.reshape(b * 2, nz, nz))
+        aff = direction(factor, w_l, w_u, r_d, r_l, r_u, s_l * z_l, s_u * z_u, s_l, s_u)
+        _, ds_l, ds_u, dz_l, dz_u = aff
+        alpha = jnp.minimum(
+            jnp.minimum(_max_step(s_l, ds_l, has_lo), _max_step(s_u, ds_u, has_hi)),
+            jnp.minimum(_max_step(z_l, dz_l, has_lo), _max_step(z_u, dz_u, has_hi)),
+        )[:, None]
+        mu_aff = (
+            jnp.sum((s_l + alpha * ds_l) * (z_l + alpha * dz_l), -1)
+            + jnp.sum((s_u + alpha * ds_u) * (z_u + alpha * dz_u), -1)
+        ) / n_sides
+        sigma = jnp.clip(mu_aff / jnp.maximum(mu, 1e-30), 0.0, 1.0) ** 3
+        smu = (sigma * mu)[:, None]
+        rc_l = jnp.where(has_lo, s_l * z_l + ds_l * dz_l - smu, 0.0)
+        rc_u = jnp.where(has_hi, s_u * z_u + ds_u * dz_u - smu, 0.0)
+        dx, ds_l, ds_u, dz_l, dz_u = direction(
+            factor, w_l, w_u, r_d, r_l, r_u, rc_l, rc_u, s_l, s_u
+        )
+        alpha = 0.99 * jnp.minimum(
+            jnp.minimum(_max_step(s_l, ds_l, has_lo), _max_step(s_u, ds_u, has_hi)),
+            jnp.minimum(_max_step(z_l, dz_l, has_lo), _max_step(z_u, dz_u, has_hi)),
+        )
+        a2, a3 = alpha[:, None], alpha[:, None, None]
+        new = (x + a3 * dx, s_l + a2 * ds_l, s_u + a2 * ds_u, z_l + a2 * dz_l, z_u + a2 * dz_u)
+        finite = jnp.all(jnp.isfinite(new[0].reshape(b, -1)), -1)
+        for part in new[1:]:
+            finite = finite & jnp.all(jnp.isfinite(part), -1)
+        # A step that left float32's range (Newton matrix too ill conditioned) stops the problem
+        # at its last point; frozen problems keep theirs.
+        stall = ~finite & ~stopped
+        go = ~stopped & finite
+        go2, go3 = go[:, None], go[:, None, None]
+        x = jnp.where(go3, new[0], x)
+        s_l = jnp.where(go2 & has_lo, new[1], s_l)
+        s_u = jnp.where(go2 & has_hi, new[2], s_u)
+        z_l = jnp.where(go2 & has_lo, new[3], z_l)
+        z_u = jnp.where(go2 & has_hi, new[4], z_u)
+        y = z_u - z_l
+        iters = jnp.where(stopped, iters, k + 1)
+        ok = criteria(g, rows, vr, x, y, j_half0, opts.tol)[3] & ~stopped
+        best = _track(best, x, _violation(values(g, rows, x), vr), opts.tol)
+        # Primal infeasibility: the duals diverge along a Farkas ray (A^T y = 0, support < 0).
+        norm = jnp.max(jnp.abs(y), -1)
+        yn = y / jnp.maximum(norm, 1e-30)[:, None]
+        at = jnp.max(jnp.abs(_adjoint(g, rows, yn).reshape(b, -1)), -1)
+        supp = jnp.sum(jnp.where(yn > 0, vr.hi, vr.lo) * yn, -1)
+        cert = (norm > 1e3) & (at <= 1e-3) & (supp < -1e-3) & ~stopped & ~ok
+        stalled = stalled | stall
+        return k + 1, x, s_l, s_u, z_l, z_u, done | ok, infeas | cert, stalled, iters, best
+
+    def cond(state):
+        return (state[0] < opts.ipm_max_iter) & ~jnp.all(state[6] | state[7] | state[8])
+
+    stalled = jnp.zeros((b,), bool)
+    state = (jnp.int32(0), x, s_l, s_u, z_l, z_u, done, infeas, stalled, iters, best)
+    _, x, s_l, s_u, z_l, z_u, done, infeas, _, iters, best = jax.lax.while_loop(cond, body, state)
+    # Duals of the active sides only (a side is active where its dual exceeds its slack).
+    active = jnp.where(z_u > s_u, z_u, 0.0) - jnp.where(z_l > s_l, z_l, 0.0)
+    return _finish(g, rows, x, z_u - z_l, active, done, infeas, best, iters, j_half0, opts.tol)
+
+
+def ipm(
+    g: np.ndarray, rows: Rows, x0: jax.Array, j_half0: jax.Array, opts: SolverOptions
+) -> QPResult:
+    """Mehrotra's predictor-corrector interior-point method on the virtual rows, batched.
+
+    Each Newton step factors ``I + A^T W A`` (the whitened objective makes it well conditioned:
+    eigenvalues >= 1, so float32 is enough) with ``qp.dense``; with separation rows the two axes
+    form one ``2 nz`` system, without them two ``nz`` ones. Converged problems are frozen; a
+    problem whose duals diverge along a Farkas ray (OSQP's certificate on the normalized duals)
+    stops as infeasible. About 20-30 steps whatever the active set, where ADMM needs thousands on
+    the saturated (degenerate) problems of the world rows. ``x0`` only seeds the fallback.
+    """
+    gj = jnp.asarray(g, x0.dtype)
+    return _grouped(lambda r, x, j: _ipm_group(gj, r, x, j, opts), opts.chunk, rows, x0, j_half0)

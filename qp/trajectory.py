@@ -2,48 +2,102 @@
 
 from __future__ import annotations
 
+import dataclasses
+import enum
+
 import jax
 import jax.numpy as jnp
 from flax import struct
 
 from qp.poly import evaluate_pieces
 
-__all__ = ["SolveStatus", "Trajectory"]
+__all__ = ["Reason", "SolveStatus", "Trajectory"]
+
+
+class Reason(enum.IntEnum):
+    """Why a trajectory is what it is (``SolveStatus.reason``)."""
+
+    CONVERGED = 0
+    """The QP was solved to tolerance (certified)."""
+    MAX_ITER = 1
+    """Not certified within ``max_iter``: the best feasible point seen (or, if none, the one of
+    least violation) is returned."""
+    INFEASIBLE = 2
+    """OSQP's primal infeasibility certificate held (no point meets every row): the solver stopped
+    early and returned the point of least violation it saw."""
+    FIXED_ROW = 3
+    """A row the equalities fix (the start or end state, e.g. a start velocity above the bound)
+    violates its bound: the problem as posed has no solution."""
+    NOT_FINITE = 4
+    """The solver produced a non-finite point: the closed-form min_snap is returned."""
+    CLOSED_FORM = 5
+    """A closed-form method (polyline, cubic spline, min snap): no QP was solved."""
 
 
 @struct.dataclass
 class SolveStatus:
     """How a trajectory was obtained; every field ``[...]`` (one entry per trajectory).
 
-    For the closed-form methods (``polyline``, ``cubic_spline``, ``min_snap``) the solver fields are
-    trivial (converged, 0 iterations, zero residuals); ``max_violation`` is measured for every
-    method against the same corridor and bounds, so a user can see whether, e.g., ``min_snap``
-    overshoots the boxes.
+    ``max_violation``, ``feasible`` and ``safe`` are measured on the returned polynomials for every
+    method, against the same rows, so a user can see whether, e.g., ``min_snap`` overshoots the
+    boxes or the paper's corridor breaks the separation.
     """
 
-    converged: jax.Array  # bool: QP primal residual and relative duality gap within tol
-    iterations: jax.Array  # int32: solver iterations (max over the two axes)
-    primal_residual: jax.Array  # |G xi - w|_inf of the scaled QP, in units of each row's bound
-    dual_residual: jax.Array  # |xi + G^T y|_inf of the scaled QP (reported only)
-    gap: jax.Array  # duality gap relative to the trajectory's snap cost
+    converged: jax.Array  # bool: QP solved to tol, no fixed row violated
+    feasible: jax.Array  # bool: every row (fixed rows and separation rows included) within tol
+    safe: jax.Array  # bool: certified continuous distance to every teammate >= safe_distance
+    fallback: jax.Array  # bool: not the QP's certified solution (see reason)
+    reason: jax.Array  # int8: a Reason
+    relaxed: jax.Array  # bool: waypoints closer than required, so some separation row asks less
+    crowded: jax.Array  # bool: more teammates within range than max_neighbors somewhere
+    iterations: jax.Array  # int32: solver iterations
+    primal_residual: jax.Array  # largest row violation of the QP point, in units of each bound
+    dual_residual: jax.Array  # relative dual residual of the QP point
+    gap: jax.Array  # upper bound of the duality gap relative to half the snap cost
     max_violation: jax.Array  # on the returned polynomials, relative to the bound (0.01 = 1 %)
-    infeasible: jax.Array  # bool: OSQP's primal infeasibility certificate held (QP not solved)
-    fallback: jax.Array  # bool: the QP result was replaced by the closed-form min_snap
+    infeasible: jax.Array  # bool: reason is INFEASIBLE
+    min_separation: jax.Array  # certified lower bound of the continuous distance to the nearest
+    # teammate, m (inf without a team or a world)
 
     @classmethod
-    def trivial(cls, shape: tuple[int, ...], violation: jax.Array) -> SolveStatus:
+    def closed_form(
+        cls, violation: jax.Array, tol: float, min_separation: jax.Array, safe_distance: float
+    ) -> SolveStatus:
         """Status of a closed-form method."""
+        shape = violation.shape
         f = jnp.zeros(shape, jnp.float32)
         b = jnp.zeros(shape, bool)
         return cls(
             converged=jnp.ones(shape, bool),
+            feasible=violation <= tol,
+            safe=min_separation >= safe_distance,
+            fallback=b,
+            reason=jnp.full(shape, Reason.CLOSED_FORM, jnp.int8),
+            relaxed=b,
+            crowded=b,
             iterations=jnp.zeros(shape, jnp.int32),
             primal_residual=f,
             dual_residual=f,
             gap=f,
             max_violation=violation,
             infeasible=b,
-            fallback=b,
+            min_separation=min_separation,
+        )
+
+    def per_scene(self) -> SolveStatus:
+        """The status of each team (reduced over the robot axis, the last one): all robots
+        converged / feasible / safe, any fallback / relaxed / crowded / infeasible, the worst
+        reason, residuals and violation, the most iterations and the smallest separation."""
+        red = {
+            "converged": jnp.all, "feasible": jnp.all, "safe": jnp.all, "fallback": jnp.any,
+            "relaxed": jnp.any, "crowded": jnp.any, "infeasible": jnp.any,
+            "min_separation": jnp.min,
+        }  # fmt: skip
+        return self.replace(
+            **{
+                f.name: red.get(f.name, jnp.max)(getattr(self, f.name), axis=-1)
+                for f in dataclasses.fields(self)
+            }
         )
 
 
