@@ -88,7 +88,10 @@ class HybridPlanner:
       frontend: a ``Policy`` (default: ``load_pretrained()``), an ORCA world-mode controller
         (``masac_jax.orca``; perfect sensing), or any callable ``obs [N, obs_dim] -> [N, 2]``.
       backend: one of ``qp.METHODS`` (default ``min_snap_corridor``, the paper's method).
-      backend_options: keyword options for ``qp.smooth`` (``half_length=0.05``, ...).
+      backend_options: keyword options for ``qp.smooth``, problem or solver ones
+        (``half_length=0.05``, ``separation_margin=0.02``, ...); ``dynamics=False,
+        separation=False`` gives the paper's corridor QP without the world's rows.
+      solver: the corridor QP solver, one of ``qp.SOLVERS`` (default: ``qp.SolverOptions``'s).
       env: world parameters other than the team size (default: the policy's observation options
         on the default world); ``num_robots`` is taken from the scene.
       team_sizes: the team sizes the front-end serves (default: any size >= 1).
@@ -103,13 +106,16 @@ class HybridPlanner:
         env: dict[str, Any] | None = None,
         team_sizes: tuple[int, ...] | None = None,
         hold_goal: bool = True,
+        solver: str | None = None,
     ):
         if backend not in qp.METHODS:
             raise ValueError(f"backend must be one of {qp.METHODS}, got {backend!r}")
         self.frontend = load_pretrained() if frontend is None else frontend
         self.backend = backend
         self.backend_options = dict(backend_options or {})
-        qp.SmoothOptions(**self.backend_options).validate()
+        if solver is not None:
+            self.backend_options["solver"] = solver
+        self.options, self.solver_options = qp.split_overrides(**self.backend_options)
         self.env_overrides = dict(env or {})
         self.team_sizes = team_sizes
         self.hold_goal = hold_goal
@@ -154,7 +160,7 @@ class HybridPlanner:
         if key not in self._compiled:
             params = self.env_params(n)
             controller = _as_controller(self.frontend, params)
-            method, opts, hold = self.backend, self.backend_options, self.hold_goal
+            method, hold = self.backend, self.hold_goal
             total = float(params.dt) * int(params.episode_length)
             metric_times = jnp.asarray(sample_times(total, METRIC_INTERVAL), jnp.float32)
             dense_times = jnp.asarray(sample_times(total, DENSE_INTERVAL), jnp.float32)
@@ -168,7 +174,18 @@ class HybridPlanner:
                 self.traces += 1
                 keys = jax.random.split(key, starts.shape[0])
                 wp, fm = jax.vmap(one_scene)(starts, goals, keys)
-                traj = qp.smooth(wp, params.dt, method=method, **opts)
+                # The plan must be drivable in this world and keep its robots apart; it ends with
+                # the front-end's final velocity (zero for a robot at rest on its goal).
+                end_vel = (wp[..., -1, :] - wp[..., -2, :]) / params.dt
+                traj = qp.smooth(
+                    wp,
+                    params.dt,
+                    method=method,
+                    world=params,
+                    end_vel=end_vel,
+                    options=self.options,
+                    solver_options=self.solver_options,
+                )
                 pts = traj.evaluate(metric_times)  # [B, N, M, 2] on Table V's grid
                 dense = traj.evaluate(dense_times)
                 return PlanResult(

@@ -12,11 +12,13 @@ the equality constraints, (19) the safety-zone boxes, (20)-(21) the comfort and 
 
 from qp.api import smooth
 from qp.metrics import (
+    action_profile,
     cost_comfort,
     cost_energy,
     cost_smooth,
     min_pairwise_distance,
     path_length,
+    step_actions,
     trajectory_metrics,
 )
 from qp.options import METHODS, SOLVERS, SmoothOptions, SolverOptions, split_overrides
@@ -32,6 +34,7 @@ __all__ = [
     "SolverOptions",
     "Trajectory",
     "WorldModel",
+    "action_profile",
     "cost_comfort",
     "cost_energy",
     "cost_smooth",
@@ -39,5 +42,6 @@ __all__ = [
     "path_length",
     "smooth",
     "split_overrides",
+    "step_actions",
     "trajectory_metrics",
 ]

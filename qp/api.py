@@ -223,6 +223,7 @@ def _smooth_core(spec: _Spec, waypoints: jax.Array, bc: dict[str, jax.Array]) ->
             reason=reason,
             relaxed=cs.relaxed,
             crowded=cs.crowded,
+            separation_active=cs.separation_active,
             iterations=cs.iterations,
             primal_residual=cs.primal_residual,
             dual_residual=cs.dual_residual,

@@ -224,6 +224,7 @@ class CorridorStatus(NamedTuple):
     fixed_violation: jax.Array  # largest violation of a row fixed by the equalities (row units)
     relaxed: jax.Array  # bool: some separation row asks less than the required distance
     crowded: jax.Array  # bool: more robots within range than max_neighbors
+    separation_active: jax.Array  # bool: a separation row binds at the returned point
 
 
 def _phys_bounds(st: Static, center, half, part, unit, is_box, offset):
@@ -269,18 +270,21 @@ def _forward(st: Static, rows: solvers.Rows, x0: jax.Array, j_half0: jax.Array):
             converged=jnp.ones(b, bool), infeasible=jnp.zeros(b, bool),
             fallback=jnp.zeros(b, jnp.int8), primal=z, dual=z, gap=z,
         )  # fmt: skip
-    if st.solver.solver == "ipm":
+    name = st.solver.solver
+    if name == "auto":
+        name = "ipm" if qp.limits.dynamics else "admm"
+    if name == "ipm":
         return solvers.ipm(qp.g, rows, x0, j_half0, st.solver)
-    if st.solver.solver == "admm":
+    if name == "admm":
         return solvers.admm(qp.g, qp.lam, rows, x0, j_half0, st.solver)
     return solvers.boxosqp(qp.g, rows, x0, j_half0, st.solver)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
 def solve_qp(st: Static, rows: solvers.Rows, x0: jax.Array, j_half0: jax.Array) -> solvers.QPResult:
-    """The QP solution map ``rows -> xi`` (``[B, 2, nz]``), differentiable in reverse mode.
+    """The QP solution map ``rows -> xi`` (``[B, A, nz]``), differentiable in reverse mode.
 
-    ``rows``: the bounds and separation normals (``qp.solvers.Rows``); ``x0 [B, 2, nz]`` the warm
+    ``rows``: the bounds and separation normals (``qp.solvers.Rows``); ``x0 [B, A, nz]`` the warm
     start and ``j_half0 [B]`` half the snap cost at ``xi = 0`` (for the gap test), neither
     differentiated.
 
@@ -303,41 +307,41 @@ def _solve_qp_fwd(st, rows, x0, j_half0):
 
 def _solve_qp_bwd(st, saved, cts):
     x, y, rows = saved
-    ct = cts.x  # [B, 2, nz]; cotangents of the other outputs are ignored
+    ct = cts.x  # [B, A, nz]; cotangents of the other outputs are ignored
     dt = ct.dtype
-    b, _, nz = ct.shape
+    b, na, nz = ct.shape
     g = jnp.asarray(st.qp.g, dt)
     vr = solvers.virtual(rows)
     up, lo = y > 0, y < 0
-    k = min(vr.lo.shape[1], 2 * nz)
+    k = min(vr.lo.shape[1], na * nz)
     zero_rows = jax.tree.map(jnp.zeros_like, rows)
     if k == 0:
         return zero_rows, jnp.zeros_like(x), jnp.zeros(b, dt)
     score, idx = jax.lax.top_k(jnp.where(up | lo, jnp.abs(y) + 1.0, 0.0), k)  # [B, k]
     mask = (score > 0).astype(dt)
-    a = solvers.active_rows(g, vr, idx)  # [B, k, 2 nz]
+    a = solvers.active_rows(g, vr, idx)  # [B, k, A nz]
     qm, r, keep = solvers.active_qr(a, mask)
     xf, cf = x.reshape(b, -1), ct.reshape(b, -1)
     qtc = jnp.einsum("bnk,bn->bk", qm, cf)
     b_bar = solvers.solve_upper(r, qtc, transpose=False) * keep  # [B, k]
     u = cf - jnp.einsum("bnk,bk->bn", qm, qtc)
     nu = -solvers.solve_upper(r, jnp.einsum("bnk,bn->bk", qm, xf), transpose=False) * keep
-    a_bar = -(nu[..., None] * u[:, None, :] + b_bar[..., None] * xf[:, None, :])  # [B, k, 2 nz]
+    a_bar = -(nu[..., None] * u[:, None, :] + b_bar[..., None] * xf[:, None, :])  # [B, k, A nz]
     base = jnp.asarray(vr.base)[idx]
-    coef_bar = jnp.einsum("bkan,bkn->bka", a_bar.reshape(b, k, 2, nz), g[base])  # [B, k, 2]
+    coef_bar = jnp.einsum("bkan,bkn->bka", a_bar.reshape(b, k, na, nz), g[base])  # [B, k, A]
     brow = jnp.arange(b)[:, None]
     u_n = vr.lo.shape[1]
     side = jnp.take_along_axis(up, idx, 1)
     hi_bar = jnp.zeros((b, u_n), dt).at[brow, idx].add(jnp.where(side, b_bar, 0.0))
     lo_bar = jnp.zeros((b, u_n), dt).at[brow, idx].add(jnp.where(side, 0.0, b_bar))
-    c_bar = jnp.zeros((b, u_n, 2), dt).at[brow, idx].add(coef_bar)
+    c_bar = jnp.zeros((b, u_n, na), dt).at[brow, idx].add(coef_bar)
     m = rows.lb.shape[2]
     j, ll = rows.normal.shape[1:3]
     grads = solvers.Rows(
-        lb=lo_bar[:, : 2 * m].reshape(b, 2, m),
-        ub=hi_bar[:, : 2 * m].reshape(b, 2, m),
-        normal=c_bar[:, 2 * m :].reshape(b, j, ll, 2),
-        sep_lb=lo_bar[:, 2 * m :].reshape(b, j, ll),
+        lb=lo_bar[:, : na * m].reshape(b, na, m),
+        ub=hi_bar[:, : na * m].reshape(b, na, m),
+        normal=c_bar[:, na * m :].reshape(b, j, ll, na),
+        sep_lb=lo_bar[:, na * m :].reshape(b, j, ll),
         valid=np.zeros(rows.valid.shape, jax.dtypes.float0),
     )
     return grads, jnp.zeros_like(x), jnp.zeros(b, dt)
@@ -403,30 +407,47 @@ def solve_corridor(
     rel = jnp.concatenate([data[:, :p_n] - offset[:, None], data[:, p_n:]], axis=1)
     d = jnp.swapaxes(rel, -1, -2)  # [B, 2, D]
     rows, relaxed, crowded = _rows(st, d, offset, team_poly)
-    x0 = jnp.einsum("nd,bad->ban", jnp.asarray(qp.xi0_map, dt), d)
-    j_half0 = 0.5 * jnp.sum(
-        jnp.einsum("rd,bad->bar", jnp.asarray(qp.j0_factor, dt), d) ** 2, (1, 2)
-    )
+    x0 = jnp.einsum("nd,bad->ban", jnp.asarray(qp.xi0_map, dt), d)  # [B, 2, nz]
+    j_half0 = 0.5 * jnp.sum(jnp.einsum("rd,bad->bar", jnp.asarray(qp.j0_factor, dt), d) ** 2, -1)
     sg = jax.lax.stop_gradient
-    res = solve_qp(st, rows, sg(x0), sg(j_half0))
+    if st.neighbors:  # one problem per trajectory (the separation rows couple the axes)
+        res = solve_qp(st, rows, sg(x0), sg(j_half0.sum(-1)))
+        xi = res.x
+        sep_active = jnp.any(res.y[:, 2 * qp.num_rows :] != 0, -1)
+        converged, infeasible, fallback = res.converged, res.infeasible, res.fallback
+        iterations, primal, dual, gap = res.iterations, res.primal, res.dual, res.gap
+    else:  # one problem per axis
+        split = lambda a: a.reshape((2 * b, 1) + a.shape[2:])
+        axis_rows = solvers.Rows(
+            split(rows.lb), split(rows.ub), jnp.zeros((2 * b, qp.num_pos, 0, 1), dt),
+            jnp.zeros((2 * b, qp.num_pos, 0), dt), jnp.zeros((2 * b, qp.num_pos, 0), bool),
+        )  # fmt: skip
+        res = solve_qp(st, axis_rows, sg(split(x0)), sg(j_half0.reshape(-1)))
+        xi = res.x.reshape(b, 2, -1)
+        pair = lambda a, f: f(a.reshape(b, 2), -1)
+        sep_active = jnp.zeros(b, bool)
+        converged, infeasible = pair(res.converged, jnp.all), pair(res.infeasible, jnp.any)
+        fallback, iterations = pair(res.fallback, jnp.max), pair(res.iterations, jnp.max)
+        primal, dual, gap = (pair(a, jnp.max) for a in (res.primal, res.dual, res.gap))
     x = jnp.einsum("cd,bad->bac", jnp.asarray(qp.x_map, dt), d) + jnp.einsum(
-        "cn,ban->bac", jnp.asarray(qp.x_xi, dt), res.x
+        "cn,ban->bac", jnp.asarray(qp.x_xi, dt), xi
     )  # [B, 2, C]
     n1 = qp.order + 1
     coeffs = jnp.swapaxes(x.reshape(b, 2, -1, n1), 1, 3).swapaxes(1, 2)  # [B, K, n+1, 2]
     coeffs = coeffs.at[:, :, 0, :].add(offset[:, None, :])
     fixed = _fixed_violation(st, sg(d), sg(offset))
     status = CorridorStatus(
-        converged=res.converged & (fixed <= st.solver.tol),
-        iterations=res.iterations,
-        primal_residual=res.primal,
-        dual_residual=res.dual,
-        gap=res.gap,
-        infeasible=res.infeasible,
-        fallback=res.fallback,
+        converged=converged & (fixed <= st.solver.tol),
+        iterations=iterations,
+        primal_residual=primal,
+        dual_residual=dual,
+        gap=gap,
+        infeasible=infeasible,
+        fallback=fallback,
         fixed_violation=fixed,
         relaxed=relaxed,
         crowded=crowded,
+        separation_active=sep_active,
     )
     return coeffs, status
 

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 
 __all__ = ["Factor", "cholesky", "solve"]
 
-BLOCK = 32
+BLOCK = 24
 """Block size of the factorization."""
 
 

@@ -21,15 +21,18 @@ On points ``P_0 .. P_{n-1}`` (``[..., n, 2]``) ``h`` seconds apart:
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from qp.trajectory import Trajectory
+from qp.world import WorldModel
 
 __all__ = [
     "DEFAULT_INTERVAL",
+    "action_profile",
     "cost_comfort",
     "cost_energy",
     "cost_smooth",
@@ -37,6 +40,7 @@ __all__ = [
     "path_length",
     "sample",
     "sample_times",
+    "step_actions",
     "trajectory_metrics",
 ]
 
@@ -123,3 +127,39 @@ def min_pairwise_distance(team: Trajectory | jax.Array, interval: float = 0.01) 
     i, j = np.triu_indices(n, k=1)
     diff = pts[..., i, :, :] - pts[..., j, :, :]  # [..., pairs, M, 2]
     return jnp.sqrt(jnp.min(jnp.sum(diff**2, axis=-1), axis=(-1, -2)))
+
+
+def action_profile(
+    traj: Trajectory, world: Any, interval: float = 0.01
+) -> tuple[jax.Array, jax.Array]:
+    """What a robot of ``world`` (an ``envs.EnvParams`` or ``qp.WorldModel``) needs to follow
+    ``traj``, sampled every ``interval`` s: the peak per-axis action
+    ``|acc + (damping/dt) vel| / max_accel`` (the world's continuous-time dynamics; above 1 the
+    plan cannot be driven) and the peak speed ``|vel|`` (m/s), each ``[...]``.
+    """
+    w = WorldModel.from_env(world)
+    total = float(np.max(np.sum(np.asarray(traj.durations, np.float64), axis=-1)))
+    t = jnp.asarray(sample_times(total, interval), traj.coeffs.dtype)
+    vel, acc = traj.evaluate(t, 1), traj.evaluate(t, 2)
+    act = jnp.abs(acc + w.damping_rate * vel) / w.max_accel
+    return jnp.max(act, axis=(-1, -2)), jnp.max(jnp.linalg.norm(vel, axis=-1), axis=-1)
+
+
+def step_actions(traj: Trajectory, world: Any, start_vel: jax.Array | None = None) -> jax.Array:
+    """The world's actions (in ``[-1, 1]`` where drivable) that reproduce ``traj`` at every step:
+    with ``p_k`` the plan at ``k dt``, ``v_k = (p_k - p_{k-1}) / dt`` (``v_0 = start_vel``, default
+    0) and ``a_k = (v_{k+1} - (1 - damping) v_k) / (dt max_accel)``, ``[..., S, 2]`` for the ``S``
+    whole steps of the plan. Feeding them to ``envs.MultiRobotEnv.step_env`` from the plan's start
+    at ``start_vel`` moves the robots through ``p_1, ..., p_S`` (to rounding), as long as every
+    action is within [-1, 1] and no step exceeds ``max_speed`` or leaves the arena.
+    """
+    w = WorldModel.from_env(world)
+    total = float(np.max(np.sum(np.asarray(traj.durations, np.float64), axis=-1)))
+    steps = int(np.floor(total / w.dt + 1e-9))
+    p = traj.evaluate(jnp.arange(steps + 1, dtype=traj.coeffs.dtype) * w.dt)  # [..., S+1, 2]
+    v = (p[..., 1:, :] - p[..., :-1, :]) / w.dt  # [..., S, 2] v_1 .. v_S
+    v0 = (
+        jnp.zeros_like(v[..., :1, :]) if start_vel is None else jnp.asarray(start_vel)[..., None, :]
+    )
+    prev = jnp.concatenate([jnp.broadcast_to(v0, v[..., :1, :].shape), v[..., :-1, :]], axis=-2)
+    return (v - (1.0 - w.damping) * prev) / (w.dt * w.max_accel)

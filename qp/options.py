@@ -17,7 +17,7 @@ from qp.world import WorldModel
 __all__ = ["METHODS", "SOLVERS", "Limits", "SmoothOptions", "SolverOptions", "split_overrides"]
 
 METHODS = ("polyline", "cubic_spline", "min_snap", "min_snap_corridor")
-SOLVERS = ("ipm", "admm", "boxosqp")
+SOLVERS = ("auto", "ipm", "admm", "boxosqp")
 
 
 def _is_int(v: object) -> bool:
@@ -146,11 +146,13 @@ class SmoothOptions:
 class SolverOptions:
     """How the corridor QP is solved (``min_snap_corridor`` only). Checked by ``validate``."""
 
-    solver: str = "ipm"
-    """``"ipm"`` (a batched primal-dual interior-point method; the default), ``"admm"`` (OSQP's
-    iteration with one factorization shared by the whole batch, the separation rows handled by
-    an exact projection per sample) or ``"boxosqp"`` (jaxopt's BoxOSQP on the explicit rows,
-    problem by problem with ``lax.map``)."""
+    solver: str = "auto"
+    """``"ipm"`` (a batched primal-dual interior-point method), ``"admm"`` (OSQP's iteration with
+    one factorization shared by the whole batch, the separation rows handled by an exact
+    projection per sample), ``"boxosqp"`` (jaxopt's BoxOSQP on the explicit rows, problem by
+    problem with ``lax.map``) or ``"auto"`` (the default): ``"ipm"`` with the world's rows, whose
+    saturated action bounds make the QP degenerate (ADMM then needs thousands of iterations),
+    ``"admm"`` for the paper's QP (about 25 iterations and a polish; measured, see README)."""
     max_iter: int = 1000
     """Iteration cap of ADMM and BoxOSQP (Table IV: N = 1000)."""
     ipm_max_iter: int = 60
@@ -171,10 +173,11 @@ class SolverOptions:
     chunk: int = 64
     """ADMM solves the batch in groups of at most this many trajectories (``lax.map``), so one slow
     problem holds back only its group. 0: the whole batch at once."""
-    polish_max_active: int = 32
+    polish_max_active: int = 16
     """Solution polishing (OSQP's, Stellato et al. 2020 Sec. 4) after every ADMM chunk and after
-    BoxOSQP: the KKT system on the guessed active set (at most this many rows) is solved and kept if
-    it certifies optimality. 0 disables it."""
+    BoxOSQP: the KKT system on the guessed active set (at most this many rows) is solved and kept
+    if it certifies optimality. 0 disables it. 16 covered every active set of the paper's QP
+    measured on 50-segment episodes (typically 1-7 rows)."""
     polish_refine: int = 16
     """Most active-set corrections per polish (each drops one wrong-signed row or adds one violated
     row, then re-solves; the loop stops once every problem of the batch is certified)."""

@@ -1,7 +1,8 @@
 """Batched solvers for the scaled corridor QP of a trajectory (both axes), behind one interface.
 
 Every problem of a batch has the form (``qp.corridor`` builds it; ``x = [x_0, x_1]`` the whitened
-free coefficients of the two axes, ``[2, nz]``)
+free coefficients of the two axes, ``[2, nz]``; without separation rows each axis is a problem of
+its own, ``A = 1``)
 
     minimize    1/2 |x|^2
     subject to  lb_a <= G x_a <= ub_a                  axis rows ``[2, m]``,  G^T G = diag(lam)
@@ -60,7 +61,7 @@ RHO_ADAPT_RATIO = 5.0
 from 1."""
 FREE = 1e6
 """Upper bound of a separation row (row units): never binding."""
-W_MAX = 1e8
+W_MAX = 1e7
 """Cap of the interior-point weights ``z / s`` (row units): keeps the float32 Newton matrix
 finite near convergence."""
 
@@ -68,15 +69,15 @@ finite near convergence."""
 class Rows(NamedTuple):
     """The bounds of a batch of problems (everything that changes per problem)."""
 
-    lb: jax.Array  # [B, 2, m] axis rows, row units
-    ub: jax.Array  # [B, 2, m]
-    normal: jax.Array  # [B, J, L, 2] unit normals of the separation rows (0: unused)
+    lb: jax.Array  # [B, A, m] axis rows, row units (A = 2 axes, or 1 without separation)
+    ub: jax.Array  # [B, A, m]
+    normal: jax.Array  # [B, J, L, A] unit normals of the separation rows (0: unused)
     sep_lb: jax.Array  # [B, J, L] lower bounds of the separation rows (row units)
     valid: jax.Array  # [B, J, L] bool: the separation row is used
 
 
 class QPResult(NamedTuple):
-    x: jax.Array  # [B, 2, nz] primal (the solution, or the fallback point where not converged)
+    x: jax.Array  # [B, A, nz] primal (the solution, or the fallback point where not converged)
     y: jax.Array  # [B, U] duals of the virtual rows
     iterations: jax.Array  # [B] int32
     converged: jax.Array  # [B] bool: certified to tolerance
@@ -99,48 +100,48 @@ class Virtual(NamedTuple):
 
 def virtual(rows: Rows) -> Virtual:
     """The virtual rows of ``rows``: axis rows of axis 0, of axis 1, then the separation rows."""
-    b, _, m = rows.lb.shape
+    b, na, m = rows.lb.shape
     j, ll = rows.normal.shape[1:3]
     dt = rows.lb.dtype
-    eye = jnp.eye(2, dtype=dt)
+    eye = jnp.eye(na, dtype=dt)
     coef = jnp.concatenate(
         [
-            jnp.broadcast_to(eye[:, None, :], (b, 2, m, 2)).reshape(b, 2 * m, 2),
-            rows.normal.reshape(b, j * ll, 2),
+            jnp.broadcast_to(eye[:, None, :], (b, na, m, na)).reshape(b, na * m, na),
+            rows.normal.reshape(b, j * ll, na),
         ],
         1,
     )
     lo = jnp.concatenate([rows.lb.reshape(b, -1), rows.sep_lb.reshape(b, -1)], 1)
     hi = jnp.concatenate([rows.ub.reshape(b, -1), jnp.full((b, j * ll), FREE, dt)], 1)
-    base = np.concatenate([np.arange(m), np.arange(m), np.repeat(np.arange(j), ll)])
+    base = np.concatenate([np.tile(np.arange(m), na), np.repeat(np.arange(j), ll)])
     return Virtual(lo=lo, hi=hi, coef=coef, base=base)
 
 
 def _axis_values(g: jax.Array, x: jax.Array) -> jax.Array:
-    """``G x_a`` for both axes: ``x [B, 2, nz]`` -> ``[B, 2, m]``."""
+    """``G x_a`` for every axis: ``x [B, A, nz]`` -> ``[B, A, m]``."""
     return jnp.einsum("ban,mn->bam", x, g)
 
 
 def _sep_values(normal: jax.Array, gx: jax.Array) -> jax.Array:
-    """Separation row values ``[B, J, L]`` from the axis values ``[B, 2, m]``."""
+    """Separation row values ``[B, J, L]`` from the axis values ``[B, A, m]``."""
     j = normal.shape[1]
     return jnp.einsum("bjla,baj->bjl", normal, gx[:, :, :j])
 
 
 def values(g: jax.Array, rows: Rows, x: jax.Array) -> jax.Array:
-    """``A x``: every virtual row at ``x [B, 2, nz]``, ``[B, U]``."""
+    """``A x``: every virtual row at ``x [B, A, nz]``, ``[B, U]``."""
     gx = _axis_values(g, x)
     b = x.shape[0]
     return jnp.concatenate([gx.reshape(b, -1), _sep_values(rows.normal, gx).reshape(b, -1)], 1)
 
 
 def combine(rows: Rows, y: jax.Array) -> jax.Array:
-    """Virtual duals ``[B, U]`` -> the dual of the slack ``G x`` ``[B, 2, m]``, so that
+    """Virtual duals ``[B, U]`` -> the dual of the slack ``G x`` ``[B, A, m]``, so that
     ``A^T y = G^T combine(y)`` per axis."""
-    b, _, m = rows.lb.shape
+    b, na, m = rows.lb.shape
     j, ll = rows.normal.shape[1:3]
-    y_ax = y[:, : 2 * m].reshape(b, 2, m)
-    y_sep = y[:, 2 * m :].reshape(b, j, ll)
+    y_ax = y[:, : na * m].reshape(b, na, m)
+    y_sep = y[:, na * m :].reshape(b, j, ll)
     return y_ax.at[:, :, :j].add(jnp.einsum("bjl,bjla->baj", y_sep, rows.normal))
 
 
@@ -154,12 +155,14 @@ def criteria(
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """Primal violation, relative dual residual, relative gap bound and ``done``, each ``[B]``.
 
-    ``x [B, 2, nz]``, ``y [B, U]`` virtual duals. The primal test is every row of ``x`` within
-    ``tol`` of its bounds; the dual one ``|x + A^T y|_inf <= tol max(1, |x|, |A^T y|)``. The gap
-    ``p(x) - d(y)`` equals ``sum_u y_u (bound_u - a_u x) + |x + A^T y|^2 / 2`` (bound: the one of
-    ``y_u``'s sign), so ``comp + |e|^2/2`` with ``comp = sum_u |y_u| |bound_u - a_u x|`` bounds
-    ``|p(x) - d(y)|`` from above, row by row, with no cancellation between rows or axes; it is
-    taken relative to half the snap cost ``J/2 = |x|^2/2 + j_half0``.
+    ``x [B, A, nz]``, ``y [B, U]`` virtual duals. With ``e = x + A^T y``, the duality gap
+    ``p(x) - d(y)`` equals ``sum_u y_u (bound_u - a_u x) + |e|^2 / 2`` (bound: the one of ``y_u``'s
+    sign), so ``comp + |e|^2/2`` with ``comp = sum_u |y_u| |bound_u - a_u x|`` bounds
+    ``|p(x) - d(y)|`` from above, row by row, with no cancellation between rows or axes. The dual
+    function ``d(y) = -|A^T y|^2/2 - support(y)`` is a lower bound of the optimum for every ``y``,
+    so a point with every row within ``tol`` (``rp``) and that bound within ``tol`` of half the
+    snap cost ``J/2 = |x|^2/2 + j_half0`` (``rel_gap``) is ``tol``-optimal: ``done``. The relative
+    dual residual ``|e|_inf / max(1, |x|, |A^T y|)`` is reported only.
     """
     vals = values(g, rows, x)
     rp = _violation(vals, vr)
@@ -175,7 +178,7 @@ def criteria(
     j_half = 0.5 * jnp.sum(flat(x) ** 2, -1) + j_half0
     rel_gap = (comp + 0.5 * jnp.sum(flat(e) ** 2, -1)) / jnp.maximum(j_half, 1e-9)
     finite = jnp.all(jnp.isfinite(flat(x)), -1) & jnp.all(jnp.isfinite(y), -1)
-    done = (rp <= tol) & (rd <= tol) & (rel_gap <= tol) & finite
+    done = (rp <= tol) & (rel_gap <= tol) & finite
     big = lambda a: jnp.where(jnp.isnan(a), jnp.inf, a)  # diverged duals: inf, never NaN
     return big(rp), big(rd), big(rel_gap), done
 
@@ -240,7 +243,7 @@ def active_rows(g: jax.Array, vr: Virtual, idx: jax.Array) -> jax.Array:
     """Rows ``idx [B, k]`` of the virtual matrix: ``[B, k, 2 nz]``."""
     base = jnp.asarray(vr.base)[idx]  # [B, k]
     coef = jnp.take_along_axis(vr.coef, idx[..., None], 1)  # [B, k, 2]
-    rows = coef[..., None] * g[base][:, :, None, :]  # [B, k, 2, nz]
+    rows = coef[..., None] * g[base][:, :, None, :]  # [B, k, A, nz]
     return rows.reshape(rows.shape[0], rows.shape[1], -1)
 
 
@@ -281,12 +284,13 @@ def polish(
     most violated row added, and the system solved again; the loop stops once every problem not
     in ``skip`` is certified. A result is accepted only if it is a KKT point (every row within
     ``feas_tol``, every multiplier of the right sign), so an accepted point is the optimum.
-    Returns ``x [B, 2, nz]``, ``y [B, U]``, ``ok [B]`` and ``feasible [B]`` (rows within
+    Returns ``x [B, A, nz]``, ``y [B, U]``, ``ok [B]`` and ``feasible [B]`` (rows within
     ``feas_tol``, whether or not certified optimal).
     """
     b, u_n = vr.lo.shape
     nz = g.shape[1]
-    k = min(max_active, u_n, 2 * nz)
+    na = rows.lb.shape[1]
+    k = min(max_active, u_n, na * nz)
     brow = jnp.arange(b, dtype=jnp.int32)[:, None]
     dt = vr.lo.dtype
 
@@ -296,7 +300,7 @@ def polish(
         mask = (score > 0).astype(dt)
         bnd = jnp.where(up, vr.hi, vr.lo)[brow, idx]
         xf, nu = active_set_solve(active_rows(g, vr, idx), bnd, mask)
-        x = xf.reshape(b, 2, nz)
+        x = xf.reshape(b, na, nz)
         y_new = jnp.zeros_like(y).at[brow, idx].add(nu)
         vals = values(g, rows, x)
         fits = jnp.sum(act, -1) <= k
@@ -352,6 +356,10 @@ class _Sets(NamedTuple):
 
 
 def _sets(rows: Rows) -> _Sets:
+    if rows.normal.shape[2] == 0:  # intervals only
+        b, dt = rows.lb.shape[0], rows.lb.dtype
+        return _Sets(rows.lb, rows.ub, jnp.zeros((b, 0, 4, 2), dt), jnp.zeros((b, 0, 4), dt),
+                     jnp.zeros((b, 0, 4), bool))  # fmt: skip
     j = rows.normal.shape[1]
     lo = jnp.swapaxes(rows.lb[:, :, :j], 1, 2)  # [B, J, 2]
     hi = jnp.swapaxes(rows.ub[:, :, :j], 1, 2)
@@ -446,9 +454,9 @@ class _Best(NamedTuple):
     """The best point seen per problem: lowest objective among the feasible ones, and the one
     of least violation."""
 
-    x: jax.Array  # [B, 2, nz] best feasible
+    x: jax.Array  # [B, A, nz] best feasible
     p: jax.Array  # [B] its objective (inf: none seen)
-    lv_x: jax.Array  # [B, 2, nz] least violation
+    lv_x: jax.Array  # [B, A, nz] least violation
     lv: jax.Array  # [B] its violation
 
 
@@ -556,7 +564,7 @@ def admm(
     g: np.ndarray, lam: np.ndarray, rows: Rows, x0: jax.Array, j_half0: jax.Array,
     opts: SolverOptions,
 ) -> QPResult:  # fmt: skip
-    """The batched ADMM (module doc): ``x0 [B, 2, nz]`` warm start, ``j_half0 [B]`` half the snap
+    """The batched ADMM (module doc): ``x0 [B, A, nz]`` warm start, ``j_half0 [B]`` half the snap
     cost at ``x = 0`` (for the relative gap)."""
     dt = x0.dtype
     gj, lj = jnp.asarray(g, dt), jnp.asarray(lam, dt)
@@ -569,14 +577,13 @@ def admm(
 
 
 def explicit_matrix(g: jax.Array, normal: jax.Array) -> jax.Array:
-    """The virtual matrix of one problem, ``[U, 2 nz]``: ``blockdiag(G, G)`` then the separation
-    rows (``normal [J, L, 2]``)."""
+    """The virtual matrix of one problem, ``[U, A nz]``: ``blockdiag(G, .., G)`` (``A`` axes) then
+    the separation rows (``normal [J, L, A]``)."""
     m, nz = g.shape
-    z = jnp.zeros_like(g)
-    top = jnp.concatenate([jnp.concatenate([g, z], 1), jnp.concatenate([z, g], 1)], 0)
-    j, ll = normal.shape[:2]
-    sep = normal[..., None] * g[:j][:, None, None, :]  # [J, L, 2, nz]
-    return jnp.concatenate([top, sep.reshape(j * ll, 2 * nz)], 0)
+    j, ll, na = normal.shape
+    top = jnp.kron(jnp.eye(na, dtype=g.dtype), g)  # [A m, A nz]
+    sep = normal[..., None] * g[:j][:, None, None, :]  # [J, L, A, nz]
+    return jnp.concatenate([top, sep.reshape(j * ll, na * nz)], 0)
 
 
 def boxosqp(
@@ -592,7 +599,7 @@ def boxosqp(
 
     dt = x0.dtype
     gj = jnp.asarray(g, dt)
-    b, _, nz = x0.shape
+    b, na, nz = x0.shape
     vr = virtual(rows)
     solver = BoxOSQP(
         eq_qp_solve=opts.boxosqp_eq_qp_solve,
@@ -606,7 +613,7 @@ def boxosqp(
         implicit_diff=False,
         jit=True,
     )
-    eye = jnp.eye(2 * nz, dtype=dt)
+    eye = jnp.eye(na * nz, dtype=dt)
 
     def one(args):
         normal, lo, hi, xi = args
@@ -619,7 +626,7 @@ def boxosqp(
         )
         infeas = st.status == BoxOSQP.PRIMAL_INFEASIBLE
         return (
-            sol.primal[0].reshape(2, nz),
+            sol.primal[0].reshape(na, nz),
             sol.dual_eq,
             jnp.asarray(st.iter_num, jnp.int32),
             infeas,
@@ -649,20 +656,20 @@ def boxosqp(
 
 
 def _newton_matrix(g: jax.Array, rows: Rows, omega: jax.Array, joint: bool) -> jax.Array:
-    """``I + A^T diag(omega) A``: ``[B, 2 nz, 2 nz]`` (``joint``) or per axis ``[B, 2, nz, nz]``.
+    """``I + A^T diag(omega) A``: ``[B, 2 nz, 2 nz]`` (``joint``) or per axis ``[B, A, nz, nz]``.
 
     A separation row on the position row j adds ``omega n n^T`` to the 2x2 axis block of that row,
     so every row of ``G`` carries three weights (xx, yy, xy) and the matrix is three weighted
     Gram matrices of ``G``.
     """
-    b, _, m = rows.lb.shape
+    b, na, m = rows.lb.shape
     j, ll = rows.normal.shape[1:3]
     nz = g.shape[1]
-    w_ax = omega[:, : 2 * m].reshape(b, 2, m)
+    w_ax = omega[:, : na * m].reshape(b, na, m)
     eye = jnp.eye(nz, dtype=g.dtype)
     if not joint:
         return eye + jnp.einsum("bam,mn,mk->bank", w_ax, g, g)
-    w_sep = omega[:, 2 * m :].reshape(b, j, ll)
+    w_sep = omega[:, na * m :].reshape(b, j, ll)
     nn = jnp.einsum("bjl,bjla,bjlc->bjac", w_sep, rows.normal, rows.normal)  # [B, J, 2, 2]
     diag = w_ax.at[:, 0, :j].add(nn[..., 0, 0]).at[:, 1, :j].add(nn[..., 1, 1])
     kaa = eye + jnp.einsum("bam,mn,mk->bank", diag, g, g)  # [B, 2, nz, nz]
@@ -674,7 +681,7 @@ def _newton_matrix(g: jax.Array, rows: Rows, omega: jax.Array, joint: bool) -> j
 
 
 def _adjoint(g: jax.Array, rows: Rows, v: jax.Array) -> jax.Array:
-    """``A^T v`` for virtual-row vectors ``v [B, U]``: ``[B, 2, nz]``."""
+    """``A^T v`` for virtual-row vectors ``v [B, U]``: ``[B, A, nz]``."""
     return jnp.einsum("bam,mn->ban", combine(rows, v), g)
 
 
@@ -684,33 +691,62 @@ def _max_step(v: jax.Array, dv: jax.Array, mask: jax.Array) -> jax.Array:
     return jnp.minimum(1.0, jnp.min(ratio, -1))
 
 
-def _ipm_group(g, rows: Rows, x0, j_half0, opts: SolverOptions) -> QPResult:
-    """Mehrotra predictor-corrector on one group of problems (see ``ipm``)."""
+class _IPMState(NamedTuple):
+    """Interior-point iterate of a batch: primal, slacks and duals of both sides of every virtual
+    row (unused sides: slack 1, dual 0), and the per-problem flags."""
+
+    x: jax.Array  # [B, A, nz]
+    s_l: jax.Array  # [B, U]
+    s_u: jax.Array  # [B, U]
+    z_l: jax.Array  # [B, U]
+    z_u: jax.Array  # [B, U]
+    done: jax.Array  # [B] certified
+    infeas: jax.Array  # [B] infeasibility certificate
+    stalled: jax.Array  # [B] a step left float32's range
+    iters: jax.Array  # [B] Newton steps taken
+    best: _Best
+
+
+def _sides(rows: Rows) -> tuple[Virtual, jax.Array, jax.Array]:
+    vr = virtual(rows)
+    return vr, vr.lo > -0.5 * FREE, vr.hi < 0.5 * FREE
+
+
+def _ipm_init(g, rows: Rows, x0, tol: float) -> _IPMState:
+    """Mehrotra's start: ``x = 0`` (the unconstrained optimum), slacks at least 1, duals 1."""
+    vr, has_lo, has_hi = _sides(rows)
+    dt, b = x0.dtype, x0.shape[0]
+    v = values(g, rows, jnp.zeros_like(x0))
+    inf = jnp.full((b,), jnp.inf, dt)
+    best = _track(_Best(x0, inf, x0, inf), x0, _violation(values(g, rows, x0), vr), tol)
+    flag = jnp.zeros((b,), bool)
+    return _IPMState(
+        x=jnp.zeros_like(x0),
+        s_l=jnp.where(has_lo, jnp.maximum(v - vr.lo, 1.0), 1.0),
+        s_u=jnp.where(has_hi, jnp.maximum(vr.hi - v, 1.0), 1.0),
+        z_l=has_lo.astype(dt),
+        z_u=has_hi.astype(dt),
+        done=flag,
+        infeas=flag,
+        stalled=flag,
+        iters=jnp.zeros((b,), jnp.int32),
+        best=best,
+    )
+
+
+def _ipm_run(g, rows: Rows, j_half0, state: _IPMState, steps: int, tol: float) -> _IPMState:
+    """Up to ``steps`` Mehrotra predictor-corrector steps; stops once every problem stopped."""
     from qp import dense
 
-    dt = x0.dtype
-    b, _, nz = x0.shape
+    b, na, nz = state.x.shape
     joint = rows.normal.shape[2] > 0
-    vr = virtual(rows)
-    has_lo = vr.lo > -0.5 * FREE
-    has_hi = vr.hi < 0.5 * FREE
-    n_sides = jnp.maximum(jnp.sum(has_lo, -1) + jnp.sum(has_hi, -1), 1).astype(dt)
-    x = jnp.zeros_like(x0)
-    v = values(g, rows, x)
-    s_l = jnp.where(has_lo, jnp.maximum(v - vr.lo, 1.0), 1.0)
-    s_u = jnp.where(has_hi, jnp.maximum(vr.hi - v, 1.0), 1.0)
-    z_l = has_lo.astype(dt)
-    z_u = has_hi.astype(dt)
-    inf = jnp.full((b,), jnp.inf, dt)
-    best = _track(_Best(x0, inf, x0, inf), x0, _violation(values(g, rows, x0), vr), opts.tol)
-    done = jnp.zeros((b,), bool)
-    infeas = jnp.zeros((b,), bool)
-    iters = jnp.zeros((b,), jnp.int32)
+    vr, has_lo, has_hi = _sides(rows)
+    n_sides = jnp.maximum(jnp.sum(has_lo, -1) + jnp.sum(has_hi, -1), 1).astype(state.x.dtype)
 
     def solve_newton(factor, rhs):
         if joint:
-            return dense.solve(factor, rhs.reshape(b, -1)).reshape(b, 2, nz)
-        return dense.solve(factor, rhs.reshape(b * 2, nz)).reshape(b, 2, nz)
+            return dense.solve(factor, rhs.reshape(b, -1)).reshape(b, na, nz)
+        return dense.solve(factor, rhs.reshape(b * na, nz)).reshape(b, na, nz)
 
     def direction(factor, w_l, w_u, r_d, r_l, r_u, rc_l, rc_u, s_l, s_u):
         c = -rc_u / s_u - w_u * r_u + rc_l / s_l + w_l * r_l  # [B, U]
@@ -722,9 +758,16 @@ def _ipm_group(g, rows: Rows, x0, j_half0, opts: SolverOptions) -> QPResult:
         dz_u = jnp.where(has_hi, -rc_u / s_u - w_u * ds_u, 0.0)
         return dx, ds_l, ds_u, dz_l, dz_u
 
-    def body(state):
-        k, x, s_l, s_u, z_l, z_u, done, infeas, stalled, iters, best = state
-        stopped = done | infeas | stalled
+    def step_length(s_l, s_u, z_l, z_u, ds_l, ds_u, dz_l, dz_u):
+        return jnp.minimum(
+            jnp.minimum(_max_step(s_l, ds_l, has_lo), _max_step(s_u, ds_u, has_hi)),
+            jnp.minimum(_max_step(z_l, dz_l, has_lo), _max_step(z_u, dz_u, has_hi)),
+        )
+
+    def body(carry):
+        k, st = carry
+        x, s_l, s_u, z_l, z_u = st.x, st.s_l, st.s_u, st.z_l, st.z_u
+        stopped = st.done | st.infeas | st.stalled
         v = values(g, rows, x)
         r_d = x + _adjoint(g, rows, z_u - z_l)
         r_l = jnp.where(has_lo, v - vr.lo - s_l, 0.0)
@@ -733,13 +776,10 @@ def _ipm_group(g, rows: Rows, x0, j_half0, opts: SolverOptions) -> QPResult:
         w_l = jnp.where(has_lo, jnp.minimum(z_l / s_l, W_MAX), 0.0)
         w_u = jnp.where(has_hi, jnp.minimum(z_u / s_u, W_MAX), 0.0)
         k_mat = _newton_matrix(g, rows, w_l + w_u, joint)
-        factor = dense.cholesky(k_mat if joint else k_mat.reshape(b * 2, nz, nz))
+        factor = dense.cholesky(k_mat if joint else k_mat.reshape(b * na, nz, nz))
         aff = direction(factor, w_l, w_u, r_d, r_l, r_u, s_l * z_l, s_u * z_u, s_l, s_u)
         _, ds_l, ds_u, dz_l, dz_u = aff
-        alpha = jnp.minimum(
-            jnp.minimum(_max_step(s_l, ds_l, has_lo), _max_step(s_u, ds_u, has_hi)),
-            jnp.minimum(_max_step(z_l, dz_l, has_lo), _max_step(z_u, dz_u, has_hi)),
-        )[:, None]
+        alpha = step_length(s_l, s_u, z_l, z_u, ds_l, ds_u, dz_l, dz_u)[:, None]
         mu_aff = (
             jnp.sum((s_l + alpha * ds_l) * (z_l + alpha * dz_l), -1)
             + jnp.sum((s_u + alpha * ds_u) * (z_u + alpha * dz_u), -1)
@@ -751,17 +791,14 @@ def _ipm_group(g, rows: Rows, x0, j_half0, opts: SolverOptions) -> QPResult:
         dx, ds_l, ds_u, dz_l, dz_u = direction(
             factor, w_l, w_u, r_d, r_l, r_u, rc_l, rc_u, s_l, s_u
         )
-        alpha = 0.99 * jnp.minimum(
-            jnp.minimum(_max_step(s_l, ds_l, has_lo), _max_step(s_u, ds_u, has_hi)),
-            jnp.minimum(_max_step(z_l, dz_l, has_lo), _max_step(z_u, dz_u, has_hi)),
-        )
+        alpha = 0.99 * step_length(s_l, s_u, z_l, z_u, ds_l, ds_u, dz_l, dz_u)
         a2, a3 = alpha[:, None], alpha[:, None, None]
         new = (x + a3 * dx, s_l + a2 * ds_l, s_u + a2 * ds_u, z_l + a2 * dz_l, z_u + a2 * dz_u)
         finite = jnp.all(jnp.isfinite(new[0].reshape(b, -1)), -1)
         for part in new[1:]:
             finite = finite & jnp.all(jnp.isfinite(part), -1)
         # A step that left float32's range (Newton matrix too ill conditioned) stops the problem
-        # at its last point; frozen problems keep theirs.
+        # at its last point; stopped problems keep theirs.
         stall = ~finite & ~stopped
         go = ~stopped & finite
         go2, go3 = go[:, None], go[:, None, None]
@@ -771,27 +808,63 @@ def _ipm_group(g, rows: Rows, x0, j_half0, opts: SolverOptions) -> QPResult:
         z_l = jnp.where(go2 & has_lo, new[3], z_l)
         z_u = jnp.where(go2 & has_hi, new[4], z_u)
         y = z_u - z_l
-        iters = jnp.where(stopped, iters, k + 1)
-        ok = criteria(g, rows, vr, x, y, j_half0, opts.tol)[3] & ~stopped
-        best = _track(best, x, _violation(values(g, rows, x), vr), opts.tol)
+        ok = criteria(g, rows, vr, x, y, j_half0, tol)[3] & ~stopped
+        best = _track(st.best, x, _violation(values(g, rows, x), vr), tol)
         # Primal infeasibility: the duals diverge along a Farkas ray (A^T y = 0, support < 0).
         norm = jnp.max(jnp.abs(y), -1)
         yn = y / jnp.maximum(norm, 1e-30)[:, None]
         at = jnp.max(jnp.abs(_adjoint(g, rows, yn).reshape(b, -1)), -1)
         supp = jnp.sum(jnp.where(yn > 0, vr.hi, vr.lo) * yn, -1)
         cert = (norm > 1e3) & (at <= 1e-3) & (supp < -1e-3) & ~stopped & ~ok
-        stalled = stalled | stall
-        return k + 1, x, s_l, s_u, z_l, z_u, done | ok, infeas | cert, stalled, iters, best
+        iters = jnp.where(stopped, st.iters, st.iters + 1)
+        return k + 1, _IPMState(
+            x, s_l, s_u, z_l, z_u, st.done | ok, st.infeas | cert, st.stalled | stall, iters, best
+        )
 
-    def cond(state):
-        return (state[0] < opts.ipm_max_iter) & ~jnp.all(state[6] | state[7] | state[8])
+    def cond(carry):
+        k, st = carry
+        return (k < steps) & ~jnp.all(st.done | st.infeas | st.stalled)
 
-    stalled = jnp.zeros((b,), bool)
-    state = (jnp.int32(0), x, s_l, s_u, z_l, z_u, done, infeas, stalled, iters, best)
-    _, x, s_l, s_u, z_l, z_u, done, infeas, _, iters, best = jax.lax.while_loop(cond, body, state)
+    return jax.lax.while_loop(cond, body, (jnp.int32(0), state))[1]
+
+
+IPM_STAGES = ((16, 1), (16, 4), (None, 16))
+"""Compaction schedule of the interior-point method: (Newton steps, fraction 1/f of the group
+still iterated); the last stage runs up to ``ipm_max_iter`` in all. Measured: the median problem
+needs 8-16 steps, the slowest about 35."""
+
+
+def _ipm_group(g, rows: Rows, x0, j_half0, opts: SolverOptions) -> QPResult:
+    """Mehrotra predictor-corrector on one group of problems (see ``ipm``), in the stages of
+    ``IPM_STAGES``: after each, only the problems still running (at most the next fraction of the
+    group) are gathered into a smaller batch and iterated, so a few slow problems do not keep the
+    whole group iterating."""
+    b = x0.shape[0]
+    state = _ipm_init(g, rows, x0, opts.tol)
+    used = 0
+    for steps, frac in IPM_STAGES:
+        steps = opts.ipm_max_iter - used if steps is None else min(steps, opts.ipm_max_iter - used)
+        if steps <= 0:
+            break
+        used += steps
+        k = max(1, b // frac)
+        if k >= b:
+            state = _ipm_run(g, rows, j_half0, state, steps, opts.tol)
+            continue
+        running = ~(state.done | state.infeas | state.stalled)
+        _, idx = jax.lax.top_k(running.astype(jnp.int32), k)  # [k] running problems first
+        take = lambda a, idx=idx: a[idx]
+        sub = _ipm_run(g, jax.tree.map(take, rows), j_half0[idx], jax.tree.map(take, state),
+                       steps, opts.tol)  # fmt: skip
+        state = jax.tree.map(lambda a, s, idx=idx: a.at[idx].set(s), state, sub)
     # Duals of the active sides only (a side is active where its dual exceeds its slack).
-    active = jnp.where(z_u > s_u, z_u, 0.0) - jnp.where(z_l > s_l, z_l, 0.0)
-    return _finish(g, rows, x, z_u - z_l, active, done, infeas, best, iters, j_half0, opts.tol)
+    active = jnp.where(state.z_u > state.s_u, state.z_u, 0.0)
+    active = active - jnp.where(state.z_l > state.s_l, state.z_l, 0.0)
+    y = state.z_u - state.z_l
+    return _finish(
+        g, rows, state.x, y, active, state.done, state.infeas, state.best, state.iters, j_half0,
+        opts.tol,
+    )  # fmt: skip
 
 
 def ipm(

@@ -50,6 +50,7 @@ class SolveStatus:
     reason: jax.Array  # int8: a Reason
     relaxed: jax.Array  # bool: waypoints closer than required, so some separation row asks less
     crowded: jax.Array  # bool: more teammates within range than max_neighbors somewhere
+    separation_active: jax.Array  # bool: a separation row binds at the returned point
     iterations: jax.Array  # int32: solver iterations
     primal_residual: jax.Array  # largest row violation of the QP point, in units of each bound
     dual_residual: jax.Array  # relative dual residual of the QP point
@@ -75,6 +76,7 @@ class SolveStatus:
             reason=jnp.full(shape, Reason.CLOSED_FORM, jnp.int8),
             relaxed=b,
             crowded=b,
+            separation_active=b,
             iterations=jnp.zeros(shape, jnp.int32),
             primal_residual=f,
             dual_residual=f,
@@ -91,7 +93,7 @@ class SolveStatus:
         red = {
             "converged": jnp.all, "feasible": jnp.all, "safe": jnp.all, "fallback": jnp.any,
             "relaxed": jnp.any, "crowded": jnp.any, "infeasible": jnp.any,
-            "min_separation": jnp.min,
+            "separation_active": jnp.any, "min_separation": jnp.min,
         }  # fmt: skip
         return self.replace(
             **{

@@ -1,0 +1,241 @@
+"""Planning benchmark: ``HybridPlanner.plan`` per scene against RVO2, and the back-end's targets.
+
+    python -m experiments.bench_plan                  # per-scene time at batch 1, 64, 256
+    python -m experiments.bench_plan --targets        # safety / drivability / snap-cost targets
+    python -m experiments.bench_plan --quick          # smoke run of both
+
+**Speed.** Random 3-robot scenes from a seed disjoint from the evaluation seed, planned by the
+shipped policy and the default back-end (``min_snap_corridor`` with the world's rows), per scene
+at each batch size (first call excluded, median of repeats), and the RVO2 C++ library (``pyrvo``,
+one simulator per scene, ``world_config`` parameters, the episode's steps) on the same scenes in
+the same process. The front-end alone (``polyline`` back-end) is timed too.
+
+**Targets.** For 3 robots (default arena, 50 steps; the first 64 scenes whose waypoints keep
+``safe_distance``), 6 robots (default arena, 100 steps) and 12 robots (3 m arena, 100 steps), the
+world back-end against the paper's corridor QP on the same waypoints: scenes whose smooth
+trajectories come closer than ``safe_distance`` (sampled every 0.01 s), trajectories that need
+more than the action bound (0.01 s samples of ``acc + (damping/dt) vel``; slack 1e-3) or exceed
+the speed cap, the largest deviation when the world is driven with the plan's step actions, the
+solver status, and the snap cost against the paper's QP where no separation row binds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import qp
+from envs import EnvParams, EnvState, MultiRobotEnv, scenarios
+from masac_jax.evaluate import EVAL_SEED
+from masac_jax.orca import world_config
+from masac_jax.planner import HybridPlanner
+from masac_jax.policy import load_pretrained
+from qp.corridor import build_corridor_qp
+
+SEED = 424_242
+"""Root key of the held-out scenes (disjoint from ``EVAL_SEED`` and the training keys)."""
+SLACK = 1e-3
+"""Relative slack of the action and speed checks (the QP's tolerance)."""
+
+assert SEED != EVAL_SEED
+
+
+def _scenes(n: int, num: int, half: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    keys = jax.random.split(jax.random.PRNGKey(seed), num)
+    s, g = jax.vmap(lambda k: scenarios.random(k, n, half))(keys)
+    return np.asarray(s), np.asarray(g)
+
+
+def _time(fn, reps: int) -> float:
+    """Median wall time of ``fn()`` over ``reps`` calls."""
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def rvo2_seconds(starts: np.ndarray, goals: np.ndarray, params: EnvParams) -> float:
+    """Wall time of RVO2 (``pyrvo``) planning every scene, one simulator per scene: the episode's
+    steps with RVO2's example preferred velocity (towards the goal, capped at the speed)."""
+    import pyrvo
+
+    cfg = world_config(params)
+    t0 = time.perf_counter()
+    for s, g in zip(starts.astype(np.float64), goals.astype(np.float64), strict=True):
+        sim = pyrvo.RVOSimulator()
+        sim.set_time_step(cfg.time_step)
+        sim.set_agent_defaults(1e6, len(s), cfg.time_horizon, cfg.time_horizon, cfg.radius,
+                               cfg.max_speed)  # fmt: skip
+        for p in s:
+            sim.add_agent((float(p[0]), float(p[1])))
+        for _ in range(int(params.episode_length)):
+            for i in range(len(s)):
+                p = sim.get_agent_position(i).to_tuple()
+                d = g[i] - np.asarray(p)
+                n = math.hypot(d[0], d[1])
+                d = d * (cfg.max_speed / n) if n > cfg.max_speed else d
+                sim.set_agent_pref_velocity(i, (float(d[0]), float(d[1])))
+            sim.do_step()
+    return time.perf_counter() - t0
+
+
+def speed(batches: list[int], reps: int, solver: str | None) -> None:
+    policy = load_pretrained()
+    params = EnvParams()
+    full = HybridPlanner(policy, solver=solver)
+    front = HybridPlanner(policy, backend="polyline")
+    starts, goals = _scenes(3, max(batches), 1.0, SEED)
+    print(f"device: {jax.devices()[0].device_kind}, jax {jax.__version__}; 3-robot random scenes")
+    print(
+        "\n| batch | planner (ms/scene) | front-end only (ms/scene) | RVO2 (ms/scene) | planner / RVO2 |"
+    )
+    print("|---:|---:|---:|---:|---:|")
+    per_scene = {}
+    for b in batches:
+        s, g = starts[:b], goals[:b]
+        full.plan(s, g)  # compile
+        front.plan(s, g)
+        t_full = _time(lambda s=s, g=g: full.plan(s, g).trajectory.coeffs, reps) / b
+        t_front = _time(lambda s=s, g=g: front.plan(s, g).trajectory.coeffs, reps) / b
+        n_rvo = min(b, 64)
+        t_rvo = rvo2_seconds(s[:n_rvo], g[:n_rvo], params) / n_rvo
+        per_scene[b] = t_full
+        print(f"| {b} | {1e3 * t_full:.2f} | {1e3 * t_front:.2f} | {1e3 * t_rvo:.3f} | "
+              f"{t_full / t_rvo:.1f} |", flush=True)  # fmt: skip
+    top = max(batches)
+    print(
+        f"\nper scene, batch {top} against batch 1: {per_scene[top] / per_scene[min(batches)]:.2f}x"
+    )
+
+
+def _peak_action(traj: qp.Trajectory, params: EnvParams) -> tuple[np.ndarray, np.ndarray]:
+    act, spd = qp.action_profile(traj, params, interval=0.01)
+    return np.asarray(act), np.asarray(spd)
+
+
+def _drive_deviation(traj: qp.Trajectory, params: EnvParams) -> np.ndarray:
+    """Largest distance ``[B]`` between the world driven by the plan's step actions (clipped to
+    the action range, as the world does) and the plan at every step."""
+    env = MultiRobotEnv()
+    steps = int(params.episode_length)
+    actions = jnp.swapaxes(qp.step_actions(traj, params), -2, -3)  # [B, S, N, 2]
+    plan = jnp.swapaxes(traj.evaluate(jnp.arange(1, steps + 1) * params.dt), -2, -3)
+    start = traj.evaluate(jnp.zeros(1))[..., 0, :]  # [B, N, 2]
+
+    def drive(p0, acts):
+        st = EnvState(pos=p0, vel=jnp.zeros_like(p0), goal=p0, time=jnp.zeros((), jnp.int32))
+
+        def step(st, a):
+            _, st, *_ = env.step_env(None, st, a, params)
+            return st, st.pos
+
+        return jax.lax.scan(step, st, acts)[1]
+
+    driven = jax.jit(jax.vmap(drive))(start, actions)
+    return np.asarray(jnp.max(jnp.linalg.norm(driven - plan, axis=-1), axis=(-1, -2)))
+
+
+def _snap(traj: qp.Trajectory) -> np.ndarray:
+    k = traj.durations.shape[-1]
+    cq = build_corridor_qp(tuple(float(d) for d in np.asarray(traj.durations).reshape(-1, k)[0]),
+                           qp.SmoothOptions())  # fmt: skip
+    c = np.asarray(traj.coeffs, np.float64)
+    x = np.moveaxis(c, -1, -3).reshape(c.shape[:-3] + (2, -1))
+    return np.einsum("...ac,cd,...ad->...", x, cq.hessian, x)
+
+
+def targets(n: int, half: float, steps: int, num: int, solver: str | None) -> None:
+    """The issue's figures for ``num`` scenes of ``n`` robots (see the module doc)."""
+    policy = load_pretrained()
+    env = {"arena_half_size": half, "episode_length": steps}
+    new = HybridPlanner(policy, env=env, solver=solver)
+    paper = HybridPlanner(
+        policy, env=env, backend_options={"dynamics": False, "separation": False}, solver="admm"
+    )
+    params = new.env_params(n)
+    pool = 3 * num if n == 3 else num
+    starts, goals = _scenes(n, pool, half, SEED + n)
+    front = HybridPlanner(policy, backend="polyline", env=env).plan(starts, goals)
+    wp_dist = np.asarray(front.min_distance_waypoints)
+    keep = wp_dist >= params.safe_distance
+    if n == 3:  # the first `num` scenes whose waypoints keep safe_distance
+        idx = np.flatnonzero(keep)[:num]
+    else:  # every scene, flagged ones counted
+        idx = np.arange(num)
+    starts, goals = starts[idx], goals[idx]
+    keep = keep[idx]
+    t0 = time.perf_counter()
+    r_new = new.plan(starts, goals)
+    t_new = time.perf_counter() - t0
+    r_paper = paper.plan(starts, goals)
+    if not np.allclose(r_new.waypoints, r_paper.waypoints):
+        raise AssertionError("the two planners saw different waypoints")
+    safe = float(params.safe_distance)
+    print(f"\n## {n} robots, arena {2 * half:g} m, {steps} steps: {len(idx)} scenes, "
+          f"{int(keep.sum())} whose waypoints keep {safe} m (planned in {t_new:.1f} s)")  # fmt: skip
+    print("| back-end | scenes broken (of those kept) | min distance (m) | traj. action > 1 |"
+          " peak action | traj. speed > max | drive deviation max (m) |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for name, r in (("paper corridor QP", r_paper), ("world rows (ours)", r_new)):
+        sep = np.asarray(r.min_distance_smooth)
+        act, spd = _peak_action(r.trajectory, params)
+        dev = _drive_deviation(r.trajectory, params)
+        broken = (sep < safe) & keep
+        print(f"| {name} | {int(broken.sum())} / {int(keep.sum())} (all: {int((sep < safe).sum())})"
+              f" | {sep[keep].min() if keep.any() else float('nan'):.3f} | "
+              f"{100 * np.mean(act > 1 + SLACK):.1f} % | {act.max():.3f} | "
+              f"{100 * np.mean(spd > float(params.max_speed) * (1 + SLACK)):.1f} % | "
+              f"{dev.max():.2e} |")  # fmt: skip
+    st = r_new.status
+    reason = np.asarray(st.reason).ravel()
+    names = [r.name for r in qp.Reason]
+    counts = ", ".join(
+        f"{names[i]} {c}" for i, c in enumerate(np.bincount(reason, minlength=6)) if c
+    )
+    print(f"\nstatus per trajectory ({reason.size}): {counts}; feasible "
+          f"{100 * np.mean(np.asarray(st.feasible)):.1f} %, safe {100 * np.mean(np.asarray(st.safe)):.1f} %,"
+          f" relaxed {int(np.sum(st.relaxed))}, crowded {int(np.sum(st.crowded))}, separation row"
+          f" binding {int(np.sum(st.separation_active))}; IPM steps median "
+          f"{np.median(st.iterations):.0f} / max {int(np.max(st.iterations))}")  # fmt: skip
+    scene = st.per_scene()
+    print(f"per scene: all safe {int(np.sum(scene.safe))} / {len(idx)}, all feasible "
+          f"{int(np.sum(scene.feasible))}, any fallback {int(np.sum(scene.fallback))}")  # fmt: skip
+    j_new, j_paper = _snap(r_new.trajectory), _snap(r_paper.trajectory)
+    free = ~np.asarray(st.separation_active) & np.asarray(st.converged)
+    free &= np.asarray(r_paper.status.converged)
+    rel = j_new[free] / j_paper[free] - 1.0
+    if rel.size:
+        print(f"snap cost against the paper's QP where no separation row binds ({rel.size} traj.):"
+              f" median {100 * np.median(rel):+.1f} %, within 2 %: {100 * np.mean(rel <= 0.02):.0f} %"
+              f" (the world's action rows, not separation, make the difference)")  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="smoke run: batches 1 and 4, 4 scenes")
+    ap.add_argument("--targets", action="store_true", help="the safety and drivability targets")
+    ap.add_argument("--batches", type=int, nargs="*", default=None)
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--solver", default=None, help=f"one of {qp.SOLVERS} (default: the library's)")
+    args = ap.parse_args()
+    t0 = time.perf_counter()
+    if args.targets:
+        num = 4 if args.quick else 64
+        targets(3, 1.0, 50, num, args.solver)
+        targets(6, 1.0, 100, num, args.solver)
+        targets(12, 1.5, 100, num, args.solver)
+    else:
+        batches = args.batches or ([1, 4] if args.quick else [1, 64, 256])
+        speed(batches, 1 if args.quick else args.reps, args.solver)
+    print(f"\ntotal {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
