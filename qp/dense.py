@@ -2,9 +2,11 @@
 
 jaxlib's batched LAPACK kernels (QR, triangular solve) deadlocked on a 2-core CPU when two of them
 ran concurrently at batch >= 128 (each blocks a pool thread waiting for its own batch tasks), so
-the interior-point solver factors its Newton matrices with these. Blocked right-looking Cholesky:
-``A = L L^T`` with ``L`` stored with the inverses of its diagonal blocks, so that a solve is a
-short sequence of matrix-vector products.
+the interior-point solver factors its Newton matrices with these. Blocked right-looking Cholesky
+``A = L L^T`` as a loop over block columns (the program size does not grow with the matrix;
+measured: a 196 x 196 batch of 48 compiles in 0.7 s and factors in 2.3x the time of LAPACK, an
+unrolled version in 1x but 30 s of compilation), keeping the inverses of the diagonal blocks so a
+solve is a short loop of matrix-vector products.
 """
 
 from __future__ import annotations
@@ -14,89 +16,92 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-__all__ = ["Factor", "cholesky", "solve"]
+__all__ = ["BLOCK", "Factor", "cholesky", "solve"]
 
-BLOCK = 24
-"""Block size of the factorization."""
+BLOCK = 28
+"""Block size (the matrix is padded to a multiple with an identity block)."""
 
 
 class Factor(NamedTuple):
-    """``A = L L^T``: the blocks of ``L`` and the inverses of its diagonal blocks."""
+    """``A = L L^T`` of ``n x n`` matrices padded to ``N = nb BLOCK``."""
 
-    lower: tuple[tuple[jax.Array, ...], ...]  # lower[i][j] [B, b_i, b_j] for j <= i (i = block row)
-    inv_diag: tuple[jax.Array, ...]  # [B, b_i, b_i] inverses of the diagonal blocks
+    lower: jax.Array  # [B, N, N] L
+    inv_diag: jax.Array  # [B, nb, BLOCK, BLOCK] inverses of L's diagonal blocks
+    n: int  # size before padding
 
 
 def _small_cholesky(a: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``L`` and ``L^-1`` of SPD blocks ``a [B, n, n]``, column by column (``n`` steps each)."""
     n = a.shape[-1]
     eye = jnp.eye(n, dtype=a.dtype)
+    idx = jnp.arange(n)
 
     def col(j, carry):
         a, low = carry
         d = jnp.sqrt(jnp.maximum(a[:, j, j], 1e-30))  # [B]
-        c = a[:, :, j] / d[:, None] * (jnp.arange(n) >= j)  # column j of L (zero above j)
-        low = low.at[:, :, j].set(c)
-        a = a - c[:, :, None] * c[:, None, :]  # trailing update (rows/cols < j stay untouched)
-        return a, low
+        c = a[:, :, j] / d[:, None] * (idx >= j)  # column j of L (zero above j)
+        return a - c[:, :, None] * c[:, None, :], low.at[:, :, j].set(c)
 
     _, low = jax.lax.fori_loop(0, n, col, (a, jnp.zeros_like(a)))
 
-    def inv_row(i, inv):
-        # Forward substitution on the identity: row i of L^-1.
-        row = (eye[i] - jnp.einsum("bk,bkj->bj", low[:, i, :] * (jnp.arange(n) < i), inv)) / low[
-            :, i, i
-        ][:, None]
-        return inv.at[:, i, :].set(row)
+    def inv_row(i, inv):  # forward substitution on the identity: row i of L^-1
+        acc = jnp.einsum("bk,bkj->bj", low[:, i, :] * (idx < i), inv)
+        return inv.at[:, i, :].set((eye[i] - acc) / low[:, i, i][:, None])
 
-    inv = jax.lax.fori_loop(0, n, inv_row, jnp.zeros_like(a))
-    return low, inv
+    return low, jax.lax.fori_loop(0, n, inv_row, jnp.zeros_like(a))
 
 
 def cholesky(a: jax.Array) -> Factor:
-    """Cholesky factor of SPD matrices ``a [B, n, n]`` (blocks of ``BLOCK``)."""
-    n = a.shape[-1]
-    edges = list(range(0, n, BLOCK)) + [n]
-    nb = len(edges) - 1
-    blk = [
-        [a[:, edges[i] : edges[i + 1], edges[j] : edges[j + 1]] for j in range(nb)]
-        for i in range(nb)
-    ]
-    lower = [[None] * nb for _ in range(nb)]
-    inv_diag = []
-    for j in range(nb):
-        d = blk[j][j]
-        for k in range(j):
-            d = d - jnp.einsum("bik,bjk->bij", lower[j][k], lower[j][k])
-        low, inv = _small_cholesky(d)
-        lower[j][j] = low
-        inv_diag.append(inv)
-        for i in range(j + 1, nb):
-            s = blk[i][j]
-            for k in range(j):
-                s = s - jnp.einsum("bik,bjk->bij", lower[i][k], lower[j][k])
-            lower[i][j] = jnp.einsum("bik,bjk->bij", s, inv)  # S L_jj^-T
-    return Factor(tuple(tuple(r[: i + 1]) for i, r in enumerate(lower)), tuple(inv_diag))
+    """Cholesky factor of SPD matrices ``a [B, n, n]``."""
+    b, n, _ = a.shape
+    nb = -(-n // BLOCK)
+    size = nb * BLOCK
+    if size > n:
+        pad = jnp.concatenate([jnp.zeros(n, a.dtype), jnp.ones(size - n, a.dtype)])
+        a = jnp.pad(a, ((0, 0), (0, size - n), (0, size - n))) + jnp.diag(pad)
+    block_of = jnp.arange(size) // BLOCK
+
+    def step(j, carry):
+        a, low, inv = carry  # a: the Schur complement (meaningful from block j on)
+        d = jax.lax.dynamic_slice(a, (0, j * BLOCK, j * BLOCK), (b, BLOCK, BLOCK))
+        ld, li = _small_cholesky(d)
+        col = jax.lax.dynamic_slice(a, (0, 0, j * BLOCK), (b, size, BLOCK))
+        panel = jnp.where((block_of > j)[None, :, None], jnp.einsum("bik,bjk->bij", col, li), 0.0)
+        a = a - jnp.einsum("bik,bjk->bij", panel, panel)
+        low = jax.lax.dynamic_update_slice(
+            low, jax.lax.dynamic_update_slice(panel, ld, (0, j * BLOCK, 0)), (0, 0, j * BLOCK)
+        )
+        return a, low, jax.lax.dynamic_update_slice(inv, li[:, None], (0, j, 0, 0))
+
+    init = (a, jnp.zeros_like(a), jnp.zeros((b, nb, BLOCK, BLOCK), a.dtype))
+    _, low, inv = jax.lax.fori_loop(0, nb, step, init)
+    return Factor(low, inv, n)
 
 
-def solve(f: Factor, b: jax.Array) -> jax.Array:
-    """``A^-1 b`` for ``b [B, n]`` from ``f = cholesky(A)``."""
-    nb = len(f.inv_diag)
-    sizes = [m.shape[-1] for m in f.inv_diag]
-    edges = [0]
-    for s in sizes:
-        edges.append(edges[-1] + s)
-    parts = [b[:, edges[i] : edges[i + 1]] for i in range(nb)]
-    y = []
-    for i in range(nb):  # L y = b
-        r = parts[i]
-        for k in range(i):
-            r = r - jnp.einsum("bij,bj->bi", f.lower[i][k], y[k])
-        y.append(jnp.einsum("bij,bj->bi", f.inv_diag[i], r))
-    x = [None] * nb
-    for i in reversed(range(nb)):  # L^T x = y
-        r = y[i]
-        for k in range(i + 1, nb):
-            r = r - jnp.einsum("bji,bj->bi", f.lower[k][i], x[k])
-        x[i] = jnp.einsum("bji,bj->bi", f.inv_diag[i], r)
-    return jnp.concatenate(x, -1)
+def solve(f: Factor, rhs: jax.Array) -> jax.Array:
+    """``A^-1 rhs`` for ``rhs [B, n]`` from ``f = cholesky(A)``."""
+    b = rhs.shape[0]
+    size = f.lower.shape[-1]
+    nb = f.inv_diag.shape[1]
+    r = jnp.pad(rhs, ((0, 0), (0, size - f.n)))
+
+    def forward(j, y):  # L y = r; entries of y from block j on are still zero
+        rows = jax.lax.dynamic_slice(f.lower, (0, j * BLOCK, 0), (b, BLOCK, size))
+        rj = jax.lax.dynamic_slice(r, (0, j * BLOCK), (b, BLOCK)) - jnp.einsum(
+            "bkn,bn->bk", rows, y
+        )
+        yj = jnp.einsum("bkl,bl->bk", f.inv_diag[:, j], rj)
+        return jax.lax.dynamic_update_slice(y, yj, (0, j * BLOCK))
+
+    y = jax.lax.fori_loop(0, nb, forward, jnp.zeros_like(r))
+
+    def backward(i, x):  # L^T x = y, last block first; entries of x up to block j are zero
+        j = nb - 1 - i
+        cols = jax.lax.dynamic_slice(f.lower, (0, 0, j * BLOCK), (b, size, BLOCK))
+        rj = jax.lax.dynamic_slice(y, (0, j * BLOCK), (b, BLOCK)) - jnp.einsum(
+            "bnk,bn->bk", cols, x
+        )
+        xj = jnp.einsum("blk,bl->bk", f.inv_diag[:, j], rj)
+        return jax.lax.dynamic_update_slice(x, xj, (0, j * BLOCK))
+
+    return jax.lax.fori_loop(0, nb, backward, jnp.zeros_like(r))[:, : f.n]
