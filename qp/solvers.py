@@ -274,12 +274,14 @@ def polish(
     feas_tol: float,
     refine: int,
     skip: jax.Array,
+    slack: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
     """Solution polishing (OSQP's, Stellato et al. 2020 Sec. 4), batched, refined and certified.
 
-    The active set is guessed from the signs of the virtual duals ``y [B, U]`` (the ADMM slack
-    sits on a bound exactly where its dual is non-zero), and the equality-constrained KKT system on
-    it is solved (``active_set_solve``; at most ``max_active`` rows, a static size). Then, up to
+    The active set is guessed from the virtual duals ``y [B, U]``: with the solver's ``slack``
+    (its projection of ``A x`` onto the bounds) by OSQP's rule (lower if ``slack - lo < -y``,
+    upper if ``hi - slack < y``), else from their signs (the ADMM slack sits on a bound exactly
+    where its dual is non-zero). The equality-constrained KKT system on it is solved (``active_set_solve``; at most ``max_active`` rows, a static size). Then, up to
     ``refine`` times, the row whose multiplier is most wrong-signed is dropped or, if none, the
     most violated row added, and the system solved again; the loop stops once every problem not
     in ``skip`` is certified. A result is accepted only if it is a KKT point (every row within
@@ -309,7 +311,10 @@ def polish(
         feas = feas & jnp.all(jnp.isfinite(xf), -1)
         return x, y_new, fits & dual_ok & feas, feas, vals
 
-    up, lo = y > 0, y < 0
+    if slack is None:
+        up, lo = y > 0, y < 0
+    else:
+        up, lo = (vr.hi - slack) < y, (slack - vr.lo) < -y
     x, y_out, ok, feas, vals = solve(up, lo)
 
     def body(c):
@@ -625,16 +630,12 @@ def boxosqp(
             init, params_obj=(eye, jnp.zeros_like(xf)), params_eq=a, params_ineq=(lo, hi)
         )
         infeas = st.status == BoxOSQP.PRIMAL_INFEASIBLE
-        return (
-            sol.primal[0].reshape(na, nz),
-            sol.dual_eq,
-            jnp.asarray(st.iter_num, jnp.int32),
-            infeas,
-        )
+        x, z = sol.primal
+        return x.reshape(na, nz), z, sol.dual_eq, jnp.asarray(st.iter_num, jnp.int32), infeas
 
     args = (rows.normal, vr.lo, vr.hi, x0)
     run = jax.vmap(one) if opts.boxosqp_batch == "vmap" else lambda a: jax.lax.map(one, a)
-    x, y, iters, infeas = run(args)
+    x, z, y, iters, infeas = run(args)
     inf = jnp.full((b,), jnp.inf, dt)
     best = _track(_Best(x0, inf, x0, inf), x0, _violation(values(gj, rows, x0), vr), opts.tol)
     best = _track(best, x, _violation(values(gj, rows, x), vr), opts.tol)
@@ -642,8 +643,9 @@ def boxosqp(
     if opts.polish_max_active:
         feas_tol = polish_tolerance(opts.tol, dt)
         xp, yp, okp, feas = polish(
-            gj, rows, vr, y, opts.polish_max_active, feas_tol, opts.polish_refine, skip=done
-        )
+            gj, rows, vr, y, opts.polish_max_active, feas_tol, opts.polish_refine, skip=done,
+            slack=z,
+        )  # fmt: skip
         okp = okp & ~done & criteria(gj, rows, vr, xp, yp, j_half0, opts.tol)[3]
         best = _track(best, xp, jnp.where(feas, 0.0, jnp.inf), opts.tol)
         x = jnp.where(okp[:, None, None], xp, x)

@@ -1,4 +1,5 @@
-"""Back-end (qp/): every method against an independent check (Section III, Table V)."""
+"""Back-end (qp/): every method against an independent check (Section III, Table V); the paper's
+corridor QP (no world), its status, and the options."""
 
 from __future__ import annotations
 
@@ -8,11 +9,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from qp_reference import coefficients, ipm_solve, osqp_solve, problem, snap_cost_of
 
 import qp
-from qp.corridor import build_corridor_qp
+from qp import solvers
+from qp.corridor import Static
 from qp.poly import falling
-from qp.reference import corridor_data, ipm_solve, osqp_solve, snap_cost_of
 
 DT = 0.1
 
@@ -124,34 +126,38 @@ def test_corridor_samples_inside_boxes_and_bounds(team):
     tol = 1e-4
     half = np.array([opts.half_length, opts.half_width])
     assert np.all(np.abs(p - centre) <= half * (1 + tol)), np.abs(p - centre).max()
-    assert np.all(np.abs(np.asarray(tr.evaluate(t, 1))) <= opts.v_max * (1 + tol))
-    assert np.all(np.abs(np.asarray(tr.evaluate(t, 2))) <= opts.a_max * (1 + tol))
+    assert np.all(np.abs(np.asarray(tr.evaluate(t, 1))) <= 1.0 * (1 + tol))
+    assert np.all(np.abs(np.asarray(tr.evaluate(t, 2))) <= 1.0 * (1 + tol))
     assert float(tr.status.max_violation.max()) <= tol
     # Some boxes are active: the paper's safety zone actually shapes the trajectory.
     assert np.sum(np.abs(p - centre) >= half * (1 - 1e-4)) >= 3
 
 
 def test_corridor_matches_c_osqp_and_interior_point(team):
-    cq = build_corridor_qp(tuple([DT] * 30), qp.SmoothOptions())
-    ref = osqp_solve(cq, _data(team), eps=1e-9, max_iter=100000, polish=True)
+    st = Static(tuple([DT] * 30), qp.SmoothOptions(), qp.SolverOptions(), None, 1)
+    pb = problem(st, team)
+    ref = osqp_solve(pb, eps=1e-9, max_iter=100000, polish=True)
     assert ref.solved.all()
-    tr = qp.smooth(team, DT)
-    j_ours = snap_cost_of(cq, np.asarray(tr.coeffs))
-    j_ref = snap_cost_of(cq, ref.coeffs)
-    np.testing.assert_allclose(j_ours, j_ref, rtol=1e-4)
-    t = np.linspace(0.0, 3.0, 301)
-    ref_traj = qp.Trajectory(
-        coeffs=jnp.asarray(ref.coeffs, jnp.float32), durations=tr.durations, status=tr.status
-    )
-    np.testing.assert_allclose(tr.evaluate(t), ref_traj.evaluate(t), atol=1e-4)
-    # The benchmark's tight reference (an interior point method) agrees with C OSQP too.
-    d, lo, up, _ = corridor_data(cq, _data(team))
-    xs, res = ipm_solve(cq.g, lo, up)
+    j_ref = snap_cost_of(st.qp, coefficients(pb, ref.xi))
+    # ADMM's polished solution is exact; the interior point stops within tol = 1e-3 (rows within
+    # 1e-3 of their bounds, gap bound within 1e-3 of J/2).
+    for solver, rtol in (("admm", 1e-4), ("ipm", 1e-3)):
+        tr = qp.smooth(team, DT, solver=solver)
+        assert bool(jnp.all(tr.status.converged)), solver
+        j = snap_cost_of(st.qp, np.asarray(tr.coeffs))
+        np.testing.assert_allclose(j, j_ref, rtol=rtol, err_msg=solver)
+        t = np.linspace(0.0, 3.0, 301)
+        ref_traj = qp.Trajectory(
+            coeffs=jnp.asarray(coefficients(pb, ref.xi), jnp.float32),
+            durations=tr.durations,
+            status=tr.status,
+        )
+        atol = 10 * rtol * qp.SmoothOptions().half_length  # metres
+        np.testing.assert_allclose(tr.evaluate(t), ref_traj.evaluate(t), atol=atol, err_msg=solver)
+    # The benchmark's tight reference (a float64 interior point) agrees with C OSQP too.
+    xs, res = ipm_solve(pb)
     assert res.max() < 1e-8
-    x = d @ cq.x_map.T + xs @ cq.x_xi.T
-    c = x.reshape(3, 2, 30, 6).transpose(0, 2, 3, 1)
-    c[:, :, 0, :] += team[:, :1, :]
-    np.testing.assert_allclose(snap_cost_of(cq, c), j_ref, rtol=1e-6)
+    np.testing.assert_allclose(snap_cost_of(st.qp, coefficients(pb, xs)), j_ref, rtol=1e-6)
 
 
 def test_boxosqp_solver_agrees_with_admm(team):
@@ -162,14 +168,71 @@ def test_boxosqp_solver_agrees_with_admm(team):
     np.testing.assert_allclose(a.evaluate(t), b.evaluate(t), atol=1e-4)
 
 
-def test_infeasible_bounds_are_flagged_with_fallback(team):
-    tr = qp.smooth(team, DT, a_max=0.05)
-    ms = qp.smooth(team, DT, method="min_snap")
-    assert bool(jnp.all(tr.status.infeasible)) and bool(jnp.all(tr.status.fallback))
-    assert not bool(jnp.any(tr.status.converged))
+def test_infeasible_problem_stops_early_and_is_flagged(team):
+    """A trajectory whose waypoints jump 1 m in one step cannot keep |a| <= 1 inside its boxes:
+    the certificate stops it long before max_iter, the other trajectories of the batch still
+    converge, and its fallback is the solver's least-violating point, never NaN."""
+    jump = team[0].copy()
+    jump[15:] += np.float32([1.0, 0.0])
+    batch = np.stack([team[1], jump, team[2]])
+    tr = qp.smooth(batch, DT, max_iter=1000)
+    st = tr.status
+    ok, bad = qp.Reason.CONVERGED, qp.Reason.INFEASIBLE
+    assert np.asarray(st.reason).tolist() == [ok, bad, ok]
+    assert bool(st.infeasible[1]) and bool(st.fallback[1]) and not bool(st.converged[1])
+    assert not bool(st.feasible[1]) and float(st.max_violation[1]) > 0.1
+    assert int(st.iterations[1]) < 1000  # stopped by the certificate
     assert bool(jnp.all(jnp.isfinite(tr.coeffs)))
-    np.testing.assert_allclose(tr.coeffs, ms.coeffs, atol=1e-6)
-    assert float(tr.status.max_violation.min()) > 1.0  # the bound cannot be met
+    assert bool(st.converged[0]) and bool(st.converged[2]) and int(jnp.max(st.iterations)) < 1000
+
+
+def test_fixed_row_violation_is_not_converged(team):
+    """A start velocity above v_max violates a row the equalities fix: the QP cannot satisfy it,
+    so the trajectory is neither converged nor feasible (reason FIXED_ROW)."""
+    tr = qp.smooth(team[:1], DT, start_vel=np.array([1.5, 0.0]))
+    st = tr.status
+    assert int(st.reason[0]) == qp.Reason.FIXED_ROW
+    assert not bool(st.converged[0]) and bool(st.fallback[0]) and not bool(st.feasible[0])
+    np.testing.assert_allclose(tr.evaluate([0.0], 1)[0, 0], [1.5, 0.0], atol=1e-4)
+
+
+def test_fallback_is_the_best_feasible_point_not_min_snap(team):
+    """Capped at 5 interior-point steps, no problem is certified: each returns the best feasible
+    point its solver saw (robots 1 and 2), else the least violating one (robot 0), never the
+    pinned minimal snap, which overshoots its boxes and bounds many times over."""
+    tr = qp.smooth(team, DT, solver="ipm", ipm_max_iter=5)
+    ms = qp.smooth(team, DT, method="min_snap")
+    opt = qp.smooth(team, DT)
+    st = tr.status
+    assert not bool(jnp.any(st.converged)) and bool(jnp.all(st.fallback))
+    assert np.all(np.asarray(st.reason) == qp.Reason.MAX_ITER)
+    assert np.asarray(st.feasible).tolist() == [False, True, True]
+    assert float(jnp.max(st.max_violation)) < 0.1 < float(jnp.min(ms.status.max_violation))
+    cq = Static(tuple([DT] * 30), qp.SmoothOptions(), qp.SolverOptions(), None, 1).qp
+    j, j_opt = (snap_cost_of(cq, np.asarray(t.coeffs)) for t in (tr, opt))
+    # Feasible points cost at least the optimum (to the tolerance) and far less than min_snap.
+    assert np.all(j[1:] >= j_opt[1:] * (1 - 1e-3))
+    assert np.all(j < snap_cost_of(cq, np.asarray(ms.coeffs)))
+
+
+def test_gap_test_does_not_cancel_across_axes():
+    """One two-axis problem (``min x^2/2`` per axis, one row each) whose signed duality-gap terms
+    cancel: axis 0 violates its upper bound by 9e-4 (within tol), axis 1 keeps a slack of 9e-4
+    with a non-zero dual. ``p(x) - d(y) = 0``, but the row-by-row bound is 0.0036 of J/2: not
+    converged (axis 1 is 0.36 % above its optimum)."""
+    g = jnp.ones((1, 1))
+    lb = jnp.asarray([[[-10.0], [0.4991]]])  # [B=1, A=2, m=1]
+    ub = jnp.asarray([[[-0.5009], [10.0]]])
+    empty = jnp.zeros((1, 1, 0))
+    rows = solvers.Rows(lb, ub, jnp.zeros((1, 1, 0, 2)), empty, empty.astype(bool))
+    vr = solvers.virtual(rows)
+    x = jnp.asarray([[[-0.5], [0.5]]])
+    y = jnp.asarray([[0.5, -0.5]])  # x + A^T y = 0: dual feasible
+    signed = float(jnp.sum(y * (jnp.where(y > 0, vr.hi, vr.lo) - solvers.values(g, rows, x))))
+    assert abs(signed) < 1e-7  # the joint gap p(x) - d(y) is zero
+    rp, rd, gap, done = solvers.criteria(g, rows, vr, x, y, jnp.zeros(1), 1e-3)
+    assert float(rp[0]) <= 1e-3 and float(rd[0]) < 1e-7
+    assert float(gap[0]) == pytest.approx(0.0036, rel=1e-3) and not bool(done[0])
 
 
 def test_nonuniform_dt_stride_and_order_7():
@@ -285,11 +348,14 @@ def test_compiles_once_per_shape(team):
         (dict(order=4), "order"),
         (dict(order=8), "order"),
         (dict(continuity=5), "continuity"),
+        (dict(continuity=2), "continuity"),
         (dict(sample_interval=0.0), "sample_interval"),
         (dict(method="bezier"), "method"),
         (dict(start_vel=np.array([np.nan, 0.0])), "start_vel"),
         (dict(solver="cvxpy"), "solver"),
         (dict(not_an_option=1), "not_an_option"),
+        (dict(polish_max_active=-1), "polish_max_active"),
+        (dict(max_neighbors=0), "max_neighbors"),
     ],
 )
 def test_bad_input_raises_value_error_naming_it(kwargs, name):
