@@ -23,6 +23,7 @@ hold, by the design bound) gives a lower bound of the continuous distance of eve
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -128,38 +129,41 @@ def certify(
     """Lower bound of every robot's continuous distance to its nearest teammate.
 
     ``coeffs [..., N, K, n+1, 2]``; ``durations [K]`` (numpy, the team's segment durations);
-    ``delta`` the grid step (s, at most the shortest segment); ``acc_cap [..., N]`` an optional
-    per-robot bound on ``|acc|`` per axis (for robots whose dynamics rows hold). On each grid
-    interval, ``h = n . (p_i - p_j)`` with ``n`` the direction of the summed end differences is
-    at least ``min(h_ends) - |h''|_max delta^2 / 8``, and ``|p_i - p_j| >= h``. Returns the
-    certified bound and the smallest distance on the grid, each ``[..., N]`` (``inf`` alone).
+    ``delta`` the largest grid step (s; every joint is a grid point, so positions need only be
+    continuous); ``acc_cap [..., N]`` an optional per-robot bound on ``|acc|`` per axis (for
+    robots whose dynamics rows hold). On each grid interval of length ``h``, ``n . (p_i - p_j)``
+    with ``n`` the direction of the summed end differences is at least
+    ``min(ends) - |n . (a_i - a_j)|_max h^2 / 8``, and ``|p_i - p_j|`` is at least that. Returns
+    the certified bound and the smallest distance on the grid, each ``[..., N]`` (``inf`` alone).
     """
     n = coeffs.shape[-4]
     if n < 2:
         inf = jnp.full(coeffs.shape[:-3], jnp.inf, coeffs.dtype)
         return inf, inf
     durations = np.asarray(durations, np.float64)
-    if not 0 < delta <= durations.min() + 1e-12:
-        raise ValueError(f"delta must be in (0, shortest segment {durations.min()}], got {delta}")
-    knots = np.cumsum(durations)
-    total = float(knots[-1])
-    t = np.linspace(0.0, total, int(np.ceil(total / delta - 1e-9)) + 1)  # [M]
-    h = total / (t.size - 1)
+    if not (math.isfinite(delta) and delta > 0):
+        raise ValueError(f"delta must be a finite number > 0, got {delta!r}")
+    # Each segment cut into equal steps of at most delta: every joint is a grid point, so each
+    # grid interval lies inside one segment, where the trajectory is a polynomial.
+    knots = np.concatenate([[0.0], np.cumsum(durations)])
+    cuts = np.ceil(durations / delta - 1e-9).astype(int)  # [K] grid steps per segment
+    t = np.concatenate(
+        [knots[k] + durations[k] * np.arange(c) / c for k, c in enumerate(cuts)] + [knots[-1:]]
+    )  # [M]
+    seg = np.repeat(np.arange(durations.size), cuts)  # [M-1] segment of each interval
+    step = np.repeat(durations / cuts, cuts)  # [M-1] interval lengths
     ev = jnp.asarray(eval_matrix(durations, t, coeffs.shape[-2] - 1), coeffs.dtype)
     pos = jnp.einsum("mki,...kia->...ma", ev, coeffs)  # [..., N, M, 2]
     acc = _acc_bound(coeffs, durations)  # [..., N, K, 2]
     if acc_cap is not None:
         acc = jnp.minimum(acc, acc_cap[..., None, None])
-    last = durations.size - 1
-    seg_a = np.minimum(np.searchsorted(knots, t[:-1], side="right"), last)
-    seg_b = np.minimum(np.searchsorted(knots, t[1:] - 1e-9, side="right"), last)
-    a_int = jnp.maximum(acc[..., seg_a, :], acc[..., seg_b, :])  # [..., N, M-1, 2]
+    a_int = acc[..., seg, :]  # [..., N, M-1, 2]
     rel = pos[..., :, None, :, :] - pos[..., None, :, :, :]  # [..., N, N, M, 2]
     grid = jnp.sqrt(jnp.sum(rel * rel, -1))  # [..., N, N, M]
     nrm = _unit(rel[..., :-1, :] + rel[..., 1:, :])  # [..., N, N, M-1, 2]
     h_ends = jnp.minimum(jnp.sum(rel[..., :-1, :] * nrm, -1), jnp.sum(rel[..., 1:, :] * nrm, -1))
     a_pair = a_int[..., :, None, :, :] + a_int[..., None, :, :, :]  # [..., N, N, M-1, 2]
-    lower = h_ends - jnp.sum(jnp.abs(nrm) * a_pair, -1) * h * h / 8.0
+    lower = h_ends - jnp.sum(jnp.abs(nrm) * a_pair, -1) * jnp.asarray(step**2 / 8.0, coeffs.dtype)
     eye = jnp.eye(n, dtype=bool)[:, :, None]
     lower = jnp.where(eye, jnp.inf, lower)
     grid = jnp.where(eye, jnp.inf, grid)

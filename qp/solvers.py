@@ -281,11 +281,12 @@ def polish(
     The active set is guessed from the virtual duals ``y [B, U]``: with the solver's ``slack``
     (its projection of ``A x`` onto the bounds) by OSQP's rule (lower if ``slack - lo < -y``,
     upper if ``hi - slack < y``), else from their signs (the ADMM slack sits on a bound exactly
-    where its dual is non-zero). The equality-constrained KKT system on it is solved (``active_set_solve``; at most ``max_active`` rows, a static size). Then, up to
-    ``refine`` times, the row whose multiplier is most wrong-signed is dropped or, if none, the
-    most violated row added, and the system solved again; the loop stops once every problem not
-    in ``skip`` is certified. A result is accepted only if it is a KKT point (every row within
-    ``feas_tol``, every multiplier of the right sign), so an accepted point is the optimum.
+    where its dual is non-zero). The equality-constrained KKT system on it is solved
+    (``active_set_solve``; at most ``max_active`` rows, a static size). Then, up to ``refine``
+    times, the row whose multiplier is most wrong-signed is dropped or, if none, the most violated
+    row added, and the system solved again; the loop stops once every problem not in ``skip`` is
+    certified. A result is accepted only if it is a KKT point (every row within ``feas_tol``, every
+    multiplier of the right sign), so an accepted point is the optimum.
     Returns ``x [B, A, nz]``, ``y [B, U]``, ``ok [B]`` and ``feasible [B]`` (rows within
     ``feas_tol``, whether or not certified optimal).
     """

@@ -221,17 +221,22 @@ def test_bernstein_action_rows_bound_the_action_between_samples():
 
 
 def test_certificate_is_a_lower_bound_of_the_continuous_distance(plan):
+    """Perturbed plans (random C3 perturbations, so still piecewise quintics with continuous
+    derivatives): the certified distance is below the distance sampled every 0.1 ms, and within
+    2 mm of it."""
     rng = np.random.default_rng(1)
-    coeffs = np.asarray(plan.coeffs, np.float64)[None]
+    cq = Static(tuple([DT] * 50), qp.SmoothOptions(), qp.SolverOptions(), qp.WorldModel(), 1).qp
+    coeffs = np.asarray(plan.coeffs, np.float64)  # [3, 50, 6, 2]
     durations = np.full(50, DT)
     for _ in range(3):
-        noisy = coeffs + rng.normal(0, 0.005, coeffs.shape)
-        lower, grid = separation.certify(jnp.asarray(noisy, jnp.float32), durations, 0.01)
-        tr = qp.Trajectory(jnp.asarray(noisy[0]), jnp.full((3, 50), DT), status=None)
-        fine = qp.min_pairwise_distance(tr, interval=1e-4)
-        assert float(jnp.min(lower)) <= float(fine) + 1e-6  # a lower bound
-        assert float(fine) <= float(jnp.min(grid)) + 1e-6  # the grid misses the minimum ...
-        assert float(jnp.min(lower)) >= float(fine) - 2e-3  # ... the bound is not loose
+        bump = np.einsum("cn,ran->rac", cq.x_xi, rng.normal(0, 0.5, (3, 2, cq.num_vars)))
+        noisy = coeffs + bump.reshape(3, 2, 50, 6).transpose(0, 2, 3, 1)
+        lower, grid = separation.certify(jnp.asarray(noisy[None], jnp.float32), durations, 0.01)
+        tr = qp.Trajectory(jnp.asarray(noisy), jnp.full((3, 50), DT), status=None)
+        fine = float(qp.min_pairwise_distance(tr, interval=1e-4))
+        assert float(jnp.min(lower)) <= fine + 1e-6  # a lower bound
+        assert fine <= float(jnp.min(grid)) + 1e-6  # the grid misses the minimum ...
+        assert float(jnp.min(lower)) >= fine - 2e-3  # ... the bound is not loose
 
 
 @pytest.mark.parametrize(
