@@ -270,14 +270,17 @@ def _forward(st: Static, rows: solvers.Rows, x0: jax.Array, j_half0: jax.Array):
             converged=jnp.ones(b, bool), infeasible=jnp.zeros(b, bool),
             fallback=jnp.zeros(b, jnp.int8), primal=z, dual=z, gap=z,
         )  # fmt: skip
-    name = st.solver.solver
+    opts = st.solver
+    if opts.polish_max_active is None:
+        opts = dataclasses.replace(opts, polish_max_active=64 if qp.limits.dynamics else 16)
+    name = opts.solver
     if name == "auto":
         name = "ipm" if qp.limits.dynamics else "admm"
     if name == "ipm":
-        return solvers.ipm(qp.g, rows, x0, j_half0, st.solver)
+        return solvers.ipm(qp.g, rows, x0, j_half0, opts)
     if name == "admm":
-        return solvers.admm(qp.g, qp.lam, rows, x0, j_half0, st.solver)
-    return solvers.boxosqp(qp.g, rows, x0, j_half0, st.solver)
+        return solvers.admm(qp.g, qp.lam, rows, x0, j_half0, opts)
+    return solvers.boxosqp(qp.g, rows, x0, j_half0, opts)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))

@@ -173,11 +173,12 @@ class SolverOptions:
     chunk: int = 64
     """ADMM solves the batch in groups of at most this many trajectories (``lax.map``), so one slow
     problem holds back only its group. 0: the whole batch at once."""
-    polish_max_active: int = 16
+    polish_max_active: int | None = None
     """Solution polishing (OSQP's, Stellato et al. 2020 Sec. 4) after every ADMM chunk and after
     BoxOSQP: the KKT system on the guessed active set (at most this many rows) is solved and kept
-    if it certifies optimality. 0 disables it. 16 covered every active set of the paper's QP
-    measured on 50-segment episodes (typically 1-7 rows)."""
+    if it certifies optimality. 0 disables it. ``None``: 16 for the paper's QP (its active sets
+    measured on 50-segment episodes: 1-7 rows), 64 with the world's rows (saturated action rows
+    make large active sets)."""
     polish_refine: int = 16
     """Most active-set corrections per polish (each drops one wrong-signed row or adds one violated
     row, then re-solves; the loop stops once every problem of the batch is certified)."""
@@ -192,9 +193,12 @@ class SolverOptions:
 
     def validate(self) -> SolverOptions:
         """Raises ``ValueError`` naming the first bad field; returns ``self``."""
-        for name in ("polish_max_active", "polish_refine", "chunk"):
+        for name in ("polish_refine", "chunk"):
             if not _is_int(getattr(self, name)) or getattr(self, name) < 0:
                 raise _bad(self, name, "an int >= 0")
+        k = self.polish_max_active
+        if k is not None and (not _is_int(k) or k < 0):
+            raise _bad(self, "polish_max_active", "None or an int >= 0")
         for name in (
             "max_iter",
             "ipm_max_iter",

@@ -48,10 +48,15 @@ class SeparationRows(NamedTuple):
     crowded: jax.Array  # [..., N] bool: more than k robots within range somewhere
 
 
+def _norm(v: jax.Array, keepdims: bool = False) -> jax.Array:
+    """``|v|`` over the last axis, with a finite gradient at 0 (the diagonal pairs)."""
+    return jnp.sqrt(jnp.maximum(jnp.sum(v * v, -1, keepdims=keepdims), 1e-18))
+
+
 def _unit(v: jax.Array) -> jax.Array:
-    n = jnp.sqrt(jnp.sum(v * v, -1, keepdims=True))
+    n = _norm(v, keepdims=True)
     fallback = jnp.zeros_like(v).at[..., 0].set(1.0)
-    return jnp.where(n > 1e-9, v / jnp.maximum(n, 1e-9), fallback)
+    return jnp.where(n > 1e-9, v / n, fallback)
 
 
 def separation_rows(
@@ -67,7 +72,7 @@ def separation_rows(
     """
     n = poly.shape[-3]
     rel = poly[..., :, None, :, :] - poly[..., None, :, :, :]  # [..., N, N, J, 2] p_i - p_j
-    dist = jnp.sqrt(jnp.sum(rel * rel, -1))  # [..., N, N, J]
+    dist = _norm(rel)  # [..., N, N, J]
     near = jnp.minimum(dist[..., :-1], dist[..., 1:])  # [..., N, N, J-1] per interval
     eye = jnp.eye(n, dtype=bool)[:, :, None]
     in_range = (near <= pair_range) & ~eye

@@ -61,8 +61,8 @@ RHO_ADAPT_RATIO = 5.0
 from 1."""
 FREE = 1e6
 """Upper bound of a separation row (row units): never binding."""
-W_MAX = 1e7
-"""Cap of the interior-point weights ``z / s`` (row units): keeps the float32 Newton matrix
+W_MAX = {"float32": 1e7, "float64": 1e14}
+"""Cap of the interior-point weights ``z / s`` (row units) per dtype: keeps the Newton matrix
 finite near convergence."""
 
 
@@ -745,6 +745,7 @@ def _ipm_run(g, rows: Rows, j_half0, state: _IPMState, steps: int, tol: float) -
     joint = rows.normal.shape[2] > 0
     vr, has_lo, has_hi = _sides(rows)
     n_sides = jnp.maximum(jnp.sum(has_lo, -1) + jnp.sum(has_hi, -1), 1).astype(state.x.dtype)
+    w_max = W_MAX[jnp.dtype(state.x.dtype).name]
 
     def solve_newton(factor, rhs):
         if joint:
@@ -776,8 +777,8 @@ def _ipm_run(g, rows: Rows, j_half0, state: _IPMState, steps: int, tol: float) -
         r_l = jnp.where(has_lo, v - vr.lo - s_l, 0.0)
         r_u = jnp.where(has_hi, vr.hi - v - s_u, 0.0)
         mu = (jnp.sum(s_l * z_l, -1) + jnp.sum(s_u * z_u, -1)) / n_sides  # [B]
-        w_l = jnp.where(has_lo, jnp.minimum(z_l / s_l, W_MAX), 0.0)
-        w_u = jnp.where(has_hi, jnp.minimum(z_u / s_u, W_MAX), 0.0)
+        w_l = jnp.where(has_lo, jnp.minimum(z_l / s_l, w_max), 0.0)
+        w_u = jnp.where(has_hi, jnp.minimum(z_u / s_u, w_max), 0.0)
         k_mat = _newton_matrix(g, rows, w_l + w_u, joint)
         factor = dense.cholesky(k_mat if joint else k_mat.reshape(b * na, nz, nz))
         aff = direction(factor, w_l, w_u, r_d, r_l, r_u, s_l * z_l, s_u * z_u, s_l, s_u)
@@ -863,11 +864,29 @@ def _ipm_group(g, rows: Rows, x0, j_half0, opts: SolverOptions) -> QPResult:
     # Duals of the active sides only (a side is active where its dual exceeds its slack).
     active = jnp.where(state.z_u > state.s_u, state.z_u, 0.0)
     active = active - jnp.where(state.z_l > state.s_l, state.z_l, 0.0)
-    y = state.z_u - state.z_l
-    return _finish(
-        g, rows, state.x, y, active, state.done, state.infeas, state.best, state.iters, j_half0,
-        opts.tol,
-    )  # fmt: skip
+    x, y, done, best = state.x, state.z_u - state.z_l, state.done, state.best
+    if opts.polish_max_active:
+        # Crossover: the exact optimum on the interior point's active set, for the (at most
+        # 1/8 of the group) problems the interior point did not certify, gathered.
+        k = max(1, b // 8)
+        _, idx = jax.lax.top_k((~(done | state.infeas)).astype(jnp.int32), k)
+        sub = jax.tree.map(lambda a: a[idx], rows)
+        vr = virtual(sub)
+        stop = (done | state.infeas)[idx]
+        xp, yp, okp, feas = polish(
+            g, sub, vr, active[idx], opts.polish_max_active,
+            polish_tolerance(opts.tol, x.dtype), opts.polish_refine, skip=stop,
+        )  # fmt: skip
+        okp = okp & ~stop
+        okp = okp & criteria(g, sub, vr, xp, yp, j_half0[idx], opts.tol)[3]
+        sub_best = _track(jax.tree.map(lambda a: a[idx], best), xp,
+                          jnp.where(feas, 0.0, jnp.inf), opts.tol)  # fmt: skip
+        best = jax.tree.map(lambda a, s: a.at[idx].set(s), best, sub_best)
+        x = x.at[idx].set(jnp.where(okp[:, None, None], xp, x[idx]))
+        y = y.at[idx].set(jnp.where(okp[:, None], yp, y[idx]))
+        active = active.at[idx].set(jnp.where(okp[:, None], yp, active[idx]))
+        done = done.at[idx].set(done[idx] | okp)
+    return _finish(g, rows, x, y, active, done, state.infeas, best, state.iters, j_half0, opts.tol)
 
 
 def ipm(

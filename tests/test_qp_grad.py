@@ -2,8 +2,8 @@
 
 Finite differences of a QP solution map need a tight solve, so these checks run in float64 (a
 local ``jax.enable_x64`` context, never global). The corridor gradient is the implicit derivative
-on the solver's active set (``qp.corridor.solve_qp``); jaxopt's own implicit differentiation is
-checked here too, to pin down why it is wrong at its defaults.
+on the solver's active set (``qp.corridor.solve_qp``), whichever solver found the solution; with
+separation rows it also flows through their normals to the other robots' waypoints.
 """
 
 from __future__ import annotations
@@ -11,22 +11,13 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 import qp
-from qp.corridor import Static, build_corridor_qp, solve_qp
-from qp.reference import corridor_data
+from envs import EnvParams
+from qp.corridor import Static
 
 DT = 0.1
 TIGHT = dict(tol=1e-10, max_iter=20000)
-# Robot 0 of the scripted front-end's `crossing` rollout, every 5th waypoint (0.5 s apart).
-CROSSING_ROBOT0 = np.array(
-    [
-        [-0.7, -0.5], [-0.5915, -0.3977], [-0.414, -0.2696], [-0.2315, -0.1407],
-        [-0.2082, 0.0178], [-0.1217, 0.2075], [0.0509, 0.3491], [0.2444, 0.3996],
-        [0.4429, 0.447], [0.5859, 0.4765], [0.6494, 0.4896],
-    ]
-)  # fmt: skip
 
 
 def _path(n: int = 31, seed: int = 0, amp: float = 0.08) -> np.ndarray:
@@ -67,13 +58,15 @@ def _coords(g: np.ndarray, k: int = 8, seed: int = 0) -> list[tuple[int, int]]:
 
 
 def _num_active(tr: qp.Trajectory, w: np.ndarray) -> int:
-    """Sample rows on their bound (to 1e-7 relative) for one trajectory."""
-    cq = build_corridor_qp(tuple([DT] * (w.shape[0] - 1)), qp.SmoothOptions())
+    """Box rows on their bound (to 1e-7 relative) for one trajectory."""
+    st = Static(tuple([DT] * (w.shape[0] - 1)), qp.SmoothOptions(), qp.SolverOptions(), None, 1)
+    rs = st.qp.rows
+    box = rs.kind == 0
     x = np.asarray(tr.coeffs, np.float64).transpose(2, 0, 1).reshape(2, -1)
     data = np.concatenate([w, np.zeros((4, 2))], 0)
-    vals = x @ cq.eval_rows.T
-    centre = data.T @ cq.center_map.T
-    return int(np.sum(np.abs(vals - centre) >= cq.half * (1 - 1e-7)))
+    vals = x @ rs.eval[box].T
+    centre = data.T @ rs.center[box].T
+    return int(np.sum(np.abs(vals - centre) >= rs.half[:, box] * (1 - 1e-7)))
 
 
 def test_corridor_grad_matches_finite_differences_with_active_boxes():
@@ -116,60 +109,63 @@ def test_float32_corridor_grad_close_to_float64():
     assert rel < 1e-2
 
 
+def _fd_check(cost, w, coords, eps: float = 1e-6) -> float:
+    """Largest gradient error at ``coords`` relative to the largest finite difference."""
+    g = np.asarray(jax.grad(cost)(w))
+    fd = _central_fd(jax.jit(cost), w, eps, coords)
+    gc = np.array([g[c] for c in coords])
+    return float(np.abs(gc - fd).max() / np.abs(fd).max())
+
+
 @pytest.mark.slow
-def test_jaxopt_implicit_gradient_is_wrong_only_through_its_linear_solve():
-    """jaxopt's BoxOSQP implicit gradient differentiates the right KKT system, but solves it with
-    normal-equation CG (``solve_normal_cg``, the default ``implicit_diff_solve``): on this
-    non-symmetric, ill-conditioned system (condition number ~1e5, squared by the normal equations)
-    CG stops far from the solution, whatever the forward tolerance (here a tight 1e-6). The same
-    KKT system solved exactly (dense LU) matches our active-set gradient, which matches finite
-    differences."""
-    from jax.flatten_util import ravel_pytree
-    from jaxopt import BoxOSQP
-
+def test_boxosqp_grad_matches_finite_differences():
+    """BoxOSQP's solution, differentiated on its active set (not jaxopt's implicit diff)."""
     with jax.enable_x64(True):
-        opts = qp.SmoothOptions(**TIGHT, half_length=0.05, half_width=0.05)
-        steps = tuple([0.5] * 10)
-        st = Static(steps, opts)
-        cq = st.qp
-        w = CROSSING_ROBOT0
-        data = np.concatenate([w, np.zeros((4, 2))], 0)[None]
-        _, lo, up, xi0 = (jnp.asarray(a) for a in corridor_data(cq, data))
-        nz = cq.num_vars
-        weights = jnp.asarray(np.random.default_rng(2).normal(size=nz))
+        w = jnp.asarray(_path(), jnp.float64)
+        opts = dict(solver="boxosqp", tol=1e-10, max_iter=20000)
+        tr = qp.smooth(w, DT, **opts)
+        assert bool(tr.status.converged) and _num_active(tr, np.asarray(w)) >= 2
+        cost = _cost_fn("min_snap_corridor", **opts)
+        coords = _coords(np.asarray(jax.grad(cost)(w)), k=4)
+        rel = _fd_check(cost, w, coords)
+        print(f"BoxOSQP grad vs central FD (float64): {rel:.1e}")
+        assert rel < 1e-3, rel
 
-        def ours(up):
-            r = solve_qp(st, jnp.zeros((2, nz)), lo, up, xi0, jnp.zeros(2))
-            return jnp.sum(r.x[0] * weights)
 
-        g_ours = np.asarray(jax.grad(ours)(up))[0]
-        r = solve_qp(st, jnp.zeros((2, nz)), lo, up, xi0, jnp.zeros(2))
-        assert int(jnp.sum((r.w[0] >= up[0]) & (r.y[0] > 0))) >= 1  # an active upper bound
-        i = int(np.argmax(np.abs(g_ours)))
-        e = jnp.zeros_like(up).at[0, i].set(1e-6)
-        fd = (float(ours(up + e)) - float(ours(up - e))) / 2e-6
-        assert abs(fd - g_ours[i]) < 1e-4 * abs(g_ours[i])
+def _swerve_team() -> np.ndarray:
+    """Robot 1 swerves around robot 0, keeping 0.32 m (see tests/test_qp_world.py)."""
+    tau = np.linspace(0.0, 1.0, 31)
+    s = 3 * tau**2 - 2 * tau**3
+    a = np.stack([-0.25 + 0.5 * s, 0.0 * s], -1)
+    b = np.stack([0.2 + 0.0 * s, -0.25 + 0.5 * s], -1)
+    r = b - a
+    d = np.linalg.norm(r, axis=-1, keepdims=True)
+    b = b + r / d * np.maximum(0.0, 0.32 - d)
+    c = np.stack([0.7 + 0.0 * s, -0.7 + 0.3 * s], -1)
+    return np.stack([a, b, c])
 
-        def dense_solve(matvec, b, **kw):
-            flat, unravel = ravel_pytree(b)
-            mat = jax.jacfwd(lambda v: ravel_pytree(matvec(unravel(v)))[0])(jnp.zeros_like(flat))
-            return unravel(jnp.linalg.solve(mat, flat))
 
-        g = jnp.asarray(cq.g)
+@pytest.mark.slow
+def test_grad_with_separation_rows_active_matches_finite_differences():
+    """World rows with a binding separation row: ``jax.grad`` of a cost of robot 1's trajectory
+    with respect to every waypoint of the team, robot 0's included (they move robot 1's
+    separation rows), against central differences of the re-solved QP."""
+    with jax.enable_x64(True):
+        w = jnp.asarray(_swerve_team(), jnp.float64)
+        opts = dict(world=EnvParams(), tol=1e-12, ipm_max_iter=80)
+        t = jnp.linspace(0.0, 3.0, 31)
+        weights = jnp.asarray(np.random.default_rng(3).normal(size=(31, 2)))
 
-        def jaxopt_cost(u_row, solve):
-            solver = BoxOSQP(tol=1e-6, maxiter=20000, implicit_diff_solve=solve, jit=True)
-            sol = solver.run(
-                None,
-                params_obj=(jnp.eye(nz), jnp.zeros(nz)),
-                params_eq=g,
-                params_ineq=(lo[0], u_row),
-            ).params
-            return jnp.sum(sol.primal[0] * weights)
+        def cost(x):
+            tr = qp.smooth(x, DT, **opts)
+            return jnp.sum(tr.evaluate(t)[1] * weights)
 
-        g_default = np.asarray(jax.grad(jaxopt_cost)(up[0], None))
-        g_exact = np.asarray(jax.grad(jaxopt_cost)(up[0], dense_solve))
-        err = lambda a: np.abs(a - g_ours).max() / np.abs(g_ours).max()
-        print(f"jaxopt implicit grad: default {err(g_default):.1e}, exact solve {err(g_exact):.1e}")
-        assert err(g_default) > 0.05, err(g_default)  # the reported bug: far off
-        assert err(g_exact) < 1e-3, err(g_exact)  # same KKT system, exact solve: right
+        tr = qp.smooth(w, DT, **opts)
+        assert bool(jnp.all(tr.status.converged)) and bool(tr.status.separation_active[1])
+        g = np.asarray(jax.grad(cost)(w))
+        assert np.abs(g[0]).max() > 1e-3 * np.abs(g).max()  # robot 0's waypoints matter
+        coords = _coords(g, k=6)
+        coords += [(0, *np.unravel_index(np.argmax(np.abs(g[0])), g[0].shape))]
+        rel = _fd_check(cost, w, coords, eps=1e-6)
+        print(f"separation grad vs central FD (float64): {rel:.1e}")
+        assert rel < 1e-3, rel

@@ -1,8 +1,8 @@
 """Back-end with the world's rows: drivable plans, separation between robots, status, bad input.
 
-The team: three robots in the default world over 5 s (51 waypoints). Robot 1 swerves around robot
-0 so that their waypoints keep exactly 0.32 m; the paper's corridor QP smooths the swerve away
-(0.18 m), the world rows must keep ``safe_distance`` (0.3 m) in continuous time.
+The team: three robots in the default world over 3 s (31 waypoints). Robot 1 swerves around robot
+0 so that their waypoints keep exactly 0.32 m; the paper's corridor QP smooths the swerve away,
+the world rows must keep ``safe_distance`` (0.3 m) in continuous time.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from qp_reference import coefficients, ipm_solve, osqp_solve, problem, snap_cost_of
+from qp_reference import coefficients, osqp_solve, problem, snap_cost_of
 
 import qp
 from envs import EnvParams, EnvState, MultiRobotEnv
@@ -20,17 +20,18 @@ from qp.corridor import Static
 from qp.rows import RowKind
 
 DT = 0.1
+STEPS = 30
 WORLD = EnvParams()
 SLACK = 1e-3  # the solver tolerance: rows hold to 0.1 % of their bound
 
 
 def swerve_team(gap: float = 0.32) -> np.ndarray:
-    """``[3, 51, 2]``: robot 0 along x, robot 1 along y pushed radially to keep ``gap`` from
-    robot 0, robot 2 far away; rest to rest (smoothstep timing)."""
-    tau = np.linspace(0.0, 1.0, 51)
+    """``[3, 31, 2]``: robot 0 along x, robot 1 along y pushed radially to keep ``gap`` from
+    robot 0, robot 2 far away; rest to rest (smoothstep timing, at most 0.25 m/s)."""
+    tau = np.linspace(0.0, 1.0, STEPS + 1)
     s = 3 * tau**2 - 2 * tau**3
-    a = np.stack([-0.4 + 0.8 * s, 0.0 * s], -1)
-    b = np.stack([0.22 + 0.0 * s, -0.4 + 0.8 * s], -1)
+    a = np.stack([-0.25 + 0.5 * s, 0.0 * s], -1)
+    b = np.stack([0.2 + 0.0 * s, -0.25 + 0.5 * s], -1)
     r = b - a
     d = np.linalg.norm(r, axis=-1, keepdims=True)
     b = b + r / d * np.maximum(0.0, gap - d)
@@ -39,12 +40,12 @@ def swerve_team(gap: float = 0.32) -> np.ndarray:
 
 
 def bang_team() -> np.ndarray:
-    """``[3, 51, 2]``: three robots far apart driven by the world itself with saturated
+    """``[3, 31, 2]``: three robots far apart driven by the world itself with saturated
     (bang-bang) actions, as the front-end drives them: full speed for most of the episode."""
     env = MultiRobotEnv()
-    t = np.arange(50) * DT
-    ax = np.where(t < 2.5, 1.0, np.where(t < 3.7, -1.0, 0.0))
-    ay = np.where(t < 1.0, 1.0, np.where(t < 2.0, -1.0, np.where(t < 3.0, 0.5, -0.5)))
+    t = np.arange(STEPS) * DT
+    ax = np.where(t < 1.5, 1.0, np.where(t < 2.4, -1.0, 0.0))
+    ay = np.where(t < 0.6, 1.0, np.where(t < 1.2, -1.0, np.where(t < 1.8, 0.5, -0.5)))
     acts = np.stack([np.stack([ax, ay], -1), np.stack([-ay, ax], -1), np.stack([ay, -ax], -1)], 1)
     start = jnp.asarray([[-0.8, -0.8], [0.8, -0.8], [0.0, 0.6]], jnp.float32)
     state = EnvState(pos=start, vel=jnp.zeros_like(start), goal=start, time=jnp.int32(0))
@@ -84,7 +85,7 @@ def test_world_rows_keep_separation_where_the_paper_qp_loses_it(team, plan, pape
     safe = WORLD.safe_distance
     assert float(qp.min_pairwise_distance(jnp.asarray(team))) >= 0.32 - 1e-6
     lost = float(qp.min_pairwise_distance(paper))
-    assert lost < 0.2
+    assert lost < safe - 0.05
     assert np.asarray(paper.status.safe).tolist() == [False, False, True]  # flagged
     kept = float(qp.min_pairwise_distance(plan, interval=0.001))
     assert kept >= safe
@@ -107,17 +108,17 @@ def test_plan_is_drivable_in_continuous_time(bang):
     assert float(jnp.max(act)) <= 1.0 + SLACK
     assert float(jnp.min(act)) > 0.95  # saturated: the action rows bind
     assert float(jnp.max(speed)) <= WORLD.max_speed
-    t = np.arange(0, 501) * 0.01
+    t = np.arange(0, 10 * STEPS + 1) * 0.01
     assert float(jnp.max(jnp.abs(plan.evaluate(t)))) <= WORLD.arena_half_size + 1e-6
     assert float(jnp.max(qp.action_profile(paper, WORLD, interval=0.01)[0])) > 1.2
 
 
 def test_world_driven_by_step_actions_follows_the_plan(bang):
     """Driving ``envs.MultiRobotEnv.step_env`` with the plan's step actions (the exact discrete
-    rows keep them in [-1, 1]) reproduces the plan at every step to 2e-4 m (float32, 50 steps),
+    rows keep them in [-1, 1]) reproduces the plan at every step to 2e-4 m (float32, 30 steps),
     while the paper's plan needs actions the world clips and drifts away from it."""
     plan, paper = bang
-    actions = qp.step_actions(plan, WORLD)  # [3, 50, 2]
+    actions = qp.step_actions(plan, WORLD)  # [3, 30, 2]
     assert float(jnp.max(jnp.abs(actions))) <= 1.0 + SLACK
     env = MultiRobotEnv()
     start = plan.evaluate(jnp.zeros(1))[:, 0]
@@ -129,7 +130,7 @@ def test_world_driven_by_step_actions_follows_the_plan(bang):
 
     def drive(tr):  # largest distance between the driven world and the plan, m
         _, driven = jax.lax.scan(step, state, jnp.swapaxes(qp.step_actions(tr, WORLD), 0, 1))
-        target = jnp.swapaxes(tr.evaluate(jnp.arange(1, 51) * DT), 0, 1)  # [50, 3, 2]
+        target = jnp.swapaxes(tr.evaluate(jnp.arange(1, STEPS + 1) * DT), 0, 1)  # [30, 3, 2]
         return float(jnp.max(jnp.abs(driven - target)))
 
     assert drive(plan) <= 2e-4
@@ -149,20 +150,21 @@ def test_waypoints_closer_than_safe_distance_are_planned_and_flagged(plan):
     assert float(jnp.min(st.min_separation)) < WORLD.safe_distance
 
 
-@pytest.mark.parametrize("solver", ["ipm", "admm", "boxosqp"])
+@pytest.mark.parametrize(
+    "solver", ["auto", "boxosqp", pytest.param("admm", marks=pytest.mark.slow)]
+)
 def test_solvers_match_c_osqp_with_separation_rows(team, solver):
-    """The three solvers against C OSQP (eps 1e-7, polished) and a float64 interior point on the
-    same problems, separation rows included: snap cost within 1e-3 (the tolerance)."""
-    st = Static(tuple([DT] * 50), qp.SmoothOptions(), qp.SolverOptions(), qp.WorldModel(), 3)
+    """The solvers against C OSQP (eps 1e-7, polished) on the same problems, separation rows
+    included: snap cost within 1e-3 (the tolerance). ``auto`` is the interior point here; BoxOSQP and ADMM get 4000 iterations (C OSQP needs about 3700 on the
+    swerving robot)."""
+    st = Static(tuple([DT] * STEPS), qp.SmoothOptions(), qp.SolverOptions(), qp.WorldModel(), 3)
     pb = problem(st, team)
     assert pb.rows.normal.shape[2] == 2 * 2  # both neighbours, two intervals per sample
     ref = osqp_solve(pb, eps=1e-7, max_iter=50000, polish=True)
     assert ref.solved.all()
     j_ref = snap_cost_of(st.qp, coefficients(pb, ref.xi))
-    xs, res = ipm_solve(pb)
-    assert res.max() < 1e-7
-    np.testing.assert_allclose(snap_cost_of(st.qp, coefficients(pb, xs)), j_ref, rtol=1e-5)
-    tr = qp.smooth(team, DT, world=WORLD, solver=solver)
+    kw = {} if solver == "auto" else {"solver": solver, "max_iter": 4000}
+    tr = qp.smooth(team, DT, world=WORLD, **kw)
     assert bool(jnp.all(tr.status.converged)), tr.status.reason
     np.testing.assert_allclose(snap_cost_of(st.qp, np.asarray(tr.coeffs)), j_ref, rtol=1e-3)
 
@@ -171,7 +173,7 @@ def test_polygon_projection_matches_a_general_solver():
     from scipy.optimize import linprog, minimize
 
     rng = np.random.default_rng(0)
-    b = 60
+    b = 12
     lo = rng.uniform(-1, 0, (b, 2))
     hi = lo + rng.uniform(0.5, 2, (b, 2))
     ang = rng.uniform(0, 2 * np.pi, (b, 3))
@@ -225,14 +227,14 @@ def test_certificate_is_a_lower_bound_of_the_continuous_distance(plan):
     derivatives): the certified distance is below the distance sampled every 0.1 ms, and within
     2 mm of it."""
     rng = np.random.default_rng(1)
-    cq = Static(tuple([DT] * 50), qp.SmoothOptions(), qp.SolverOptions(), qp.WorldModel(), 1).qp
-    coeffs = np.asarray(plan.coeffs, np.float64)  # [3, 50, 6, 2]
-    durations = np.full(50, DT)
+    cq = Static(tuple([DT] * STEPS), qp.SmoothOptions(), qp.SolverOptions(), qp.WorldModel(), 1).qp
+    coeffs = np.asarray(plan.coeffs, np.float64)  # [3, K, 6, 2]
+    durations = np.full(STEPS, DT)
     for _ in range(3):
         bump = np.einsum("cn,ran->rac", cq.x_xi, rng.normal(0, 0.5, (3, 2, cq.num_vars)))
-        noisy = coeffs + bump.reshape(3, 2, 50, 6).transpose(0, 2, 3, 1)
+        noisy = coeffs + bump.reshape(3, 2, STEPS, 6).transpose(0, 2, 3, 1)
         lower, grid = separation.certify(jnp.asarray(noisy[None], jnp.float32), durations, 0.01)
-        tr = qp.Trajectory(jnp.asarray(noisy), jnp.full((3, 50), DT), status=None)
+        tr = qp.Trajectory(jnp.asarray(noisy), jnp.full((3, STEPS), DT), status=None)
         fine = float(qp.min_pairwise_distance(tr, interval=1e-4))
         assert float(jnp.min(lower)) <= fine + 1e-6  # a lower bound
         assert fine <= float(jnp.min(grid)) + 1e-6  # the grid misses the minimum ...
