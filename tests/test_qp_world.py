@@ -155,8 +155,8 @@ def test_waypoints_closer_than_safe_distance_are_planned_and_flagged(plan):
 )
 def test_solvers_match_c_osqp_with_separation_rows(team, solver):
     """The solvers against C OSQP (eps 1e-7, polished) on the same problems, separation rows
-    included: snap cost within 1e-3 (the tolerance). ``auto`` is the interior point here; BoxOSQP and ADMM get 4000 iterations (C OSQP needs about 3700 on the
-    swerving robot)."""
+    included: snap cost within 1e-3 (the tolerance). ``auto`` is the interior point here; BoxOSQP
+    and ADMM get 4000 iterations (C OSQP needs about 3700 on the swerving robot)."""
     st = Static(tuple([DT] * STEPS), qp.SmoothOptions(), qp.SolverOptions(), qp.WorldModel(), 3)
     pb = problem(st, team)
     assert pb.rows.normal.shape[2] == 2 * 2  # both neighbours, two intervals per sample
