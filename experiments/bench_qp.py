@@ -1,16 +1,26 @@
-"""Back-end solve-time benchmark: 50-segment corridor QPs, batched JAX solvers vs C OSQP.
+"""Back-end solve-time benchmark: the corridor QP with the world's rows, JAX solvers vs C OSQP.
 
-    python -m experiments.bench_qp            # batches 1, 12, 64, 256 (a few minutes)
+    python -m experiments.bench_qp            # batches 1, 64, 256 scenes; episode-length sweep
     python -m experiments.bench_qp --quick    # smoke run
 
-One episode of the scripted front-end on a random scene gives 3 robots x 51 waypoints (dt 0.1 s,
-50 segments); a pool of such trajectories is tiled to each batch size. Per batch size, in one
-process: ``min_snap_corridor`` with the batched ADMM (default) and with jaxopt's BoxOSQP
-(``lax.map``), the C ``osqp`` solver on the same reduced, scaled QP in a Python loop (one solver
-set up once, then ``update(l, u)`` + warm start per problem), and the closed-form ``min_snap``.
-Accuracy is against a tight reference (an interior-point solve in float64, KKT residual 1e-9) on
-the pool: relative snap-cost error and the largest constraint violation (relative to the bound).
-Times are per trajectory (both axes), medians of repeated calls after a warm-up call.
+Run from the repository root (it uses the references of ``tests/qp_reference.py``).
+
+**Problems.** The shipped policy plans held-out random 3-robot scenes (51 waypoints, 50 segments);
+each robot's QP has the world's action, step-action and arena rows and the separation rows against
+its teammates (``qp.smooth(waypoints, 0.1, world=EnvParams())``). Per batch size (scenes), in one
+process: the default solver (``auto``: the interior point), ADMM with the per-sample projection,
+jaxopt's BoxOSQP (small batches only) and C OSQP (``osqp``, eps 1e-3, a Python loop that updates
+one solver's matrix and bounds per problem, on at most ``--c-max`` problems: its time per problem
+does not depend on the batch) on exactly the same scaled reduced problems. Accuracy is against a
+float64 interior point (KKT residual 1e-9): relative snap-cost error and the largest violation
+(relative to the bound). Times are per trajectory, the median of repeated calls after a first
+(compiling) call.
+
+**Episode length.** The same at 50, 100 and 200 segments (a robot driven by the world with
+saturated actions, one trajectory per problem, no separation): the default solver on the dense
+whitened problem (cost per step ~ segments^2 to ^3), C OSQP on the same dense problem, and C OSQP
+on the sparse form (the polynomial coefficients with the equalities as rows and every row local;
+cost per iteration ~ segments).
 """
 
 from __future__ import annotations
@@ -19,185 +29,197 @@ import argparse
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 import qp
-from envs import EnvParams, scenarios
-from experiments.backend_table import rollout_waypoints
-from qp.corridor import build_corridor_qp
-from qp.reference import corridor_data, ipm_solve, osqp_solve, snap_cost_of
+from envs import EnvParams, EnvState, MultiRobotEnv, scenarios
+from masac_jax.planner import HybridPlanner
+from masac_jax.policy import load_pretrained
+from qp.corridor import Static
+from qp.structure import equality_constraints, make_layout
+from tests.qp_reference import coefficients, ipm_solve, osqp_solve, problem, snap_cost_of
 
 DT = 0.1
+SEED = 424_243
+"""Root key of the held-out scenes (disjoint from the evaluation seed 20221017)."""
 
 
-def _pool(n_traj: int, seed: int) -> np.ndarray:
-    """``[n_traj, 51, 2]`` scripted-policy trajectories from random scenes."""
-    params = EnvParams()
-    keys = jax.random.split(jax.random.PRNGKey(seed), -(-n_traj // 3))
-    wps = np.concatenate([rollout_waypoints(*scenarios.random(k), params) for k in keys])
-    return wps[:n_traj]
+def _pool(scenes: int) -> np.ndarray:
+    """``[scenes, 3, 51, 2]`` waypoints of the shipped policy on random scenes."""
+    keys = jax.random.split(jax.random.PRNGKey(SEED), scenes)
+    s, g = jax.vmap(lambda k: scenarios.random(k, 3))(keys)
+    return np.asarray(HybridPlanner(load_pretrained(), backend="polyline").plan(s, g).waypoints)
 
 
-def _data(w: np.ndarray) -> np.ndarray:
-    return np.concatenate([w, np.zeros((w.shape[0], 4, 2))], axis=1).astype(np.float64)
-
-
-def _reference(cq, pool: np.ndarray) -> np.ndarray:
-    """Snap cost of the tight interior-point solution of every pool trajectory, ``[n]``."""
-    d, lo, up, _ = corridor_data(cq, _data(pool))
-    xs, res = ipm_solve(cq.g, lo, up)
-    if res.max() > 1e-7:
-        print(f"warning: reference KKT residual {res.max():.1e}")
-    x = d @ cq.x_map.T + xs @ cq.x_xi.T
-    c = x.reshape(pool.shape[0], 2, -1, cq.order + 1).transpose(0, 2, 3, 1)
-    c[:, :, 0, :] += pool[:, :1, :]
-    return snap_cost_of(cq, c)
-
-
-def _time(fn, reps: int, budget: float) -> float:
-    """Median wall time of ``fn()`` over up to ``reps`` calls within ``budget`` seconds."""
+def _time(fn, reps: int) -> tuple[float, float]:
+    """First-call time and the median of ``reps`` further calls, seconds."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = time.perf_counter() - t0
     ts = []
-    t_end = time.perf_counter() + budget
     for _ in range(reps):
         t0 = time.perf_counter()
-        fn()
+        jax.block_until_ready(fn())
         ts.append(time.perf_counter() - t0)
-        if time.perf_counter() > t_end:
-            break
-    return float(np.median(ts))
+    return first, float(np.median(ts))
 
 
-def _accuracy(cq, coeffs: np.ndarray, viol: np.ndarray, j_ref: np.ndarray) -> dict[str, float]:
+def _accuracy(cq, coeffs: np.ndarray, viol: np.ndarray, j_ref: np.ndarray) -> str:
     n = min(coeffs.shape[0], j_ref.shape[0])
-    j = snap_cost_of(cq, coeffs[:n])
-    rel = np.abs(j - j_ref[:n]) / j_ref[:n]
-    return {
-        "rel_med": float(np.median(rel)),
-        "rel_max": float(rel.max()),
-        "viol": float(viol.max()),
-    }
+    rel = np.abs(snap_cost_of(cq, coeffs[:n]) - j_ref[:n]) / j_ref[:n]
+    return f"{np.median(rel):.1e} / {rel.max():.1e} | {viol.max():.1e}"
 
 
-def _run_jax(name: str, w: np.ndarray, cq, j_ref: np.ndarray, budget: float, **kw) -> dict:
-    """Times ``qp.smooth(w, DT, **kw)`` (first call, then the median of repeats) and scores it."""
-
-    def fn():
-        return jax.block_until_ready(qp.smooth(w, DT, **kw))
-
+def batches(sizes: list[int], reps: int, c_max: int, box_max: int) -> None:
+    world = EnvParams()
+    pool = _pool(max(sizes))
+    st = Static(tuple([DT] * 50), qp.SmoothOptions(), qp.SolverOptions(), qp.WorldModel(), 3)
+    cq = st.qp
+    ref_n = min(len(pool), max(8, c_max // 3))
+    pb_ref = problem(st, pool[:ref_n])
     t0 = time.perf_counter()
-    tr = fn()
-    first = time.perf_counter() - t0
-    sec = _time(fn, 20, budget)
-    st = tr.status
-    acc = _accuracy(cq, np.asarray(tr.coeffs), np.asarray(st.max_violation), j_ref)
-    it = np.asarray(st.iterations)
-    return dict(
-        solver=name,
-        ms=1e3 * sec / w.shape[0],
-        first_s=first,
-        it_med=float(np.median(it)),
-        it_max=int(it.max()),
-        conv=float(np.mean(np.asarray(st.converged))),
-        **acc,
+    xs, res = ipm_solve(pb_ref)
+    j_ref = snap_cost_of(cq, coefficients(pb_ref, xs))
+    print(f"QP per trajectory: {2 * cq.num_vars} variables, {2 * cq.num_rows} rows + "
+          f"{pb_ref.rows.normal.shape[1] * pb_ref.rows.normal.shape[2]} separation rows; "
+          f"reference (float64 interior point, {3 * ref_n} trajectories, KKT residual "
+          f"{res.max():.0e}): {time.perf_counter() - t0:.0f} s")  # fmt: skip
+    print(f"device: {jax.devices()[0].device_kind}, jax {jax.__version__}, float32\n")
+    print("| scenes | solver | ms / trajectory | x C osqp | first call (s) | converged | steps "
+          "(median / max) | rel. snap-cost error (median / max) | max violation |")  # fmt: skip
+    print("|---:|---|---:|---:|---:|---:|---:|---:|---:|")
+    for b in sizes:
+        w = pool[:b]
+        n_s = max(1, min(b, c_max // 3))  # scenes C OSQP solves
+        pb = problem(st, w[:n_s])
+        r = osqp_solve(pb, eps=1e-3, max_iter=20000)
+        c_ms = 1e3 * r.seconds / pb.num
+        c_coeffs = coefficients(pb, r.xi)
+        data = np.concatenate([w[:n_s].reshape(-1, 51, 2), np.zeros((pb.num, 4, 2))], 1)
+        c_viol = np.asarray(qp.corridor.violation(
+            st, jnp.asarray(c_coeffs, jnp.float32), jnp.asarray(data, jnp.float32),
+            jnp.asarray(w[:n_s], jnp.float32)))  # fmt: skip
+        rows = []
+        for name, kw in (
+            ("interior point (auto)", {}),
+            ("ADMM + projection", {"solver": "admm"}),
+            ("jaxopt BoxOSQP", {"solver": "boxosqp"}),
+        ):
+            if name.startswith("jaxopt") and b > box_max:
+                continue
+            fn = lambda w=w, kw=kw: qp.smooth(w, DT, world=world, **kw)  # noqa: E731
+            first, sec = _time(fn, reps)
+            tr = fn()
+            st_ = tr.status
+            ms = 1e3 * sec / (3 * b)
+            it = np.asarray(st_.iterations)
+            acc = _accuracy(cq, np.asarray(tr.coeffs).reshape(-1, 50, 6, 2),
+                            np.asarray(st_.max_violation), j_ref)  # fmt: skip
+            rows.append(f"| {b} | {name} | {ms:.2f} | {ms / c_ms:.2f} | {first:.1f} | "
+                        f"{100 * np.mean(np.asarray(st_.converged)):.0f} % | "
+                        f"{np.median(it):.0f} / {it.max()} | {acc} |")  # fmt: skip
+        c_acc = _accuracy(cq, c_coeffs, c_viol, j_ref)
+        rows.append(f"| {b} | C osqp eps 1e-3 ({pb.num} traj.) | {c_ms:.2f} | 1.00 | - | "
+                    f"{100 * np.mean(r.solved):.0f} % | {np.median(r.iterations):.0f} / "
+                    f"{r.iterations.max()} | {c_acc} |")  # fmt: skip
+        print("\n".join(rows), flush=True)
+        ratio = c_ms / float(rows[0].split("|")[3])
+        print(f"scenes {b}: the interior point is {ratio:.1f}x C osqp's time per trajectory")
+
+
+def _saturated(steps: int) -> np.ndarray:
+    """``[1, steps + 1, 2]``: one robot driven by the world with bang-bang actions."""
+    env = MultiRobotEnv()
+    params = EnvParams(num_robots=1, arena_half_size=50.0, episode_length=steps)
+    t = np.arange(steps) * DT
+    a = np.stack([np.sign(np.sin(2 * np.pi * t / 3.1)), np.sign(np.cos(2 * np.pi * t / 4.3))], -1)
+    p0 = jnp.zeros((1, 2))
+    state = EnvState(pos=p0, vel=jnp.zeros_like(p0), goal=p0, time=jnp.int32(0))
+
+    def step(st, act):
+        _, st, *_ = env.step_env(None, st, act[None], params)
+        return st, st.pos[0]
+
+    _, pos = jax.lax.scan(step, state, jnp.asarray(a, jnp.float32))
+    return np.concatenate([np.zeros((1, 1, 2)), np.asarray(pos)[None]], 1)
+
+
+def _sparse_osqp(steps: int, waypoints: np.ndarray, world: qp.WorldModel) -> tuple[float, int]:
+    """C OSQP on the sparse form of one trajectory's QP (both axes): the polynomial coefficients
+    as variables, the equalities (start, end, continuity) as rows with ``l = u``, every sample row
+    local to its segment. Returns seconds (setup included) and iterations."""
+    import osqp
+    import scipy.sparse as sp
+
+    opts = qp.SmoothOptions()
+    st = Static(tuple([DT] * steps), opts, qp.SolverOptions(), world, 1)
+    cq = st.qp
+    lay = make_layout(st.step_durations, 1)
+    a_eq, b_eq = equality_constraints(lay, opts.order, opts.continuity, pinned=False)
+    data = np.concatenate([waypoints[0], np.zeros((4, 2))], 0)  # [D, 2]
+    rs = cq.rows
+    center = rs.center @ data  # [R, 2]
+    lo = center - rs.half.T
+    hi = center + rs.half.T
+    h = world.arena_half_size
+    box = (rs.kind == 0)[:, None]
+    lo, hi = np.where(box, np.maximum(lo, -h), lo), np.where(box, np.minimum(hi, h), hi)
+    eye2 = sp.identity(2, format="csc")
+    a = sp.vstack([sp.kron(eye2, sp.csc_matrix(a_eq)), sp.kron(eye2, sp.csc_matrix(rs.eval))])
+    rhs = b_eq @ data
+    lower = np.concatenate([rhs[:, 0], rhs[:, 1], lo[:, 0], lo[:, 1]])
+    upper = np.concatenate([rhs[:, 0], rhs[:, 1], hi[:, 0], hi[:, 1]])
+    hess = sp.kron(eye2, sp.csc_matrix(cq.hessian))
+    t0 = time.perf_counter()
+    s = osqp.OSQP()
+    s.setup(P=sp.csc_matrix(hess), q=np.zeros(hess.shape[0]), A=a.tocsc(), l=lower, u=upper,
+            eps_abs=1e-3, eps_rel=1e-3, max_iter=20000, verbose=False)  # fmt: skip
+    res = s.solve(raise_error=False)
+    return time.perf_counter() - t0, int(res.info.iter)
+
+
+def lengths(segments: list[int], batch: int, reps: int) -> None:
+    world = EnvParams(arena_half_size=50.0)
+    wm = qp.WorldModel.from_env(world)
+    print(
+        "\n| segments | variables / rows per axis | interior point, batch "
+        f"{batch} (ms / traj.) | steps | C osqp dense (ms) | its | C osqp sparse (ms) | its |"
     )
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for k in segments:
+        w = _saturated(k).astype(np.float32)
+        wb = np.repeat(w, batch, 0)
+        fn = lambda wb=wb: qp.smooth(wb, DT, world=world)  # noqa: E731
+        _, sec = _time(fn, reps)
+        tr = fn()
+        st = Static(tuple([DT] * k), qp.SmoothOptions(), qp.SolverOptions(), wm, 1)
+        r = osqp_solve(problem(st, w), eps=1e-3, max_iter=20000)
+        t_sparse, it_sparse = _sparse_osqp(k, w, wm)
+        print(
+            f"| {k} | {st.qp.num_vars} / {st.qp.num_rows} | {1e3 * sec / batch:.1f} | "
+            f"{int(np.max(tr.status.iterations))} | {1e3 * r.seconds / 2:.1f} | "
+            f"{int(r.iterations.max())} | {1e3 * t_sparse:.1f} | {it_sparse} |",
+            flush=True,
+        )
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="smoke run: batches 1 and 12, small pool")
-    ap.add_argument("--batches", type=int, nargs="*", default=None)
-    ap.add_argument("--pool", type=int, default=None, help="distinct trajectories (default 64)")
-    ap.add_argument("--boxosqp-max-batch", type=int, default=256, help="largest batch for BoxOSQP")
-    ap.add_argument(
-        "--tight-max-batch", type=int, default=12,
-        help="largest batch for the slower C osqp rows (eps 1e-6; polish)",
-    )  # fmt: skip
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--quick", action="store_true", help="smoke run: batches 1 and 4, 50 segments")
+    ap.add_argument("--batches", type=int, nargs="*", default=None, help="scenes (3 robots each)")
+    ap.add_argument("--c-max", type=int, default=48, help="most problems C OSQP solves per batch")
+    ap.add_argument("--boxosqp-max", type=int, default=4, help="largest batch for BoxOSQP")
+    ap.add_argument("--segments", type=int, nargs="*", default=None)
+    ap.add_argument("--reps", type=int, default=3)
     args = ap.parse_args()
-    batches = args.batches or ([1, 12] if args.quick else [1, 12, 64, 256])
-    pool_n = args.pool or (12 if args.quick else 64)
-    budget = 0.5 if args.quick else 2.0
-    t_start = time.perf_counter()
-
-    opts = qp.SmoothOptions()
-    cq = build_corridor_qp(tuple([DT] * 50), opts)
-    pool = _pool(pool_n, args.seed)
+    sizes = args.batches or ([1, 4] if args.quick else [1, 64, 256])
     t0 = time.perf_counter()
-    j_ref = _reference(cq, pool)
-    print(
-        f"pool: {pool_n} trajectories x 50 segments; QP per axis: {cq.num_vars} variables, "
-        f"{cq.num_rows} rows; reference (interior point, float64): {time.perf_counter() - t0:.1f} s"
-    )
-    print(f"device: {jax.devices()[0].device_kind}, jax {jax.__version__}, x64 off (float32)\n")
-
-    rows = []
-    for b in batches:
-        w = np.resize(pool, (b,) + pool.shape[1:]).astype(np.float32)  # tile the pool
-        entries = []
-        entries.append(_run_jax("jax ADMM (default)", w, cq, j_ref, budget))
-        if b <= args.boxosqp_max_batch:
-            entries.append(
-                _run_jax("jaxopt BoxOSQP (lax.map)", w, cq, j_ref, budget, solver="boxosqp")
-            )
-        c_runs = [(opts.tol, False)]
-        if b <= args.tight_max_batch:
-            c_runs += [(opts.tol, True), (1e-6, False)]
-        for eps, polish in c_runs:
-            r = osqp_solve(cq, _data(w), eps=eps, max_iter=20000, polish=polish)
-            viol = np.asarray(
-                qp.corridor.violation(
-                    qp.corridor.Static(tuple([DT] * 50), opts),
-                    np.asarray(r.coeffs, np.float32),
-                    _data(w).astype(np.float32),
-                )
-            )
-            acc = _accuracy(cq, r.coeffs, viol, j_ref)
-            entries.append(
-                dict(
-                    solver=f"C osqp eps={eps:g}" + (" + polish" if polish else ""),
-                    ms=1e3 * r.seconds / b,
-                    first_s=float("nan"),
-                    it_med=float(np.median(r.iterations)),
-                    it_max=int(r.iterations.max()),
-                    conv=float(r.solved.mean()),
-                    **acc,
-                )
-            )
-        ms = _run_jax("closed-form min_snap", w, cq, j_ref, budget, method="min_snap")
-        entries.append(ms | dict(first_s=float("nan"), rel_med=float("nan"), rel_max=float("nan")))
-        entries[-1]["viol"] = float("nan")
-        c_ms = next(e["ms"] for e in entries if e["solver"] == f"C osqp eps={opts.tol:g}")
-        for e in entries:
-            e["batch"] = b
-            e["vs_c"] = e["ms"] / c_ms
-        rows += entries
-        print(f"batch {b}: done ({time.perf_counter() - t_start:.0f} s elapsed)")
-
-    print(
-        "\n| batch | solver | ms / trajectory | x C osqp | iterations (median / max) | converged |"
-        " rel. snap-cost error (median / max) | max violation | first call (s) |"
-        "\n|---|---|---|---|---|---|---|---|---|"
-    )
-    for e in rows:
-        rel = "-" if np.isnan(e["rel_med"]) else f"{e['rel_med']:.1e} / {e['rel_max']:.1e}"
-        viol = "-" if np.isnan(e["viol"]) else f"{e['viol']:.1e}"
-        first = "-" if np.isnan(e["first_s"]) else f"{e['first_s']:.1f}"
-        print(
-            f"| {e['batch']} | {e['solver']} | {e['ms']:.2f} | {e['vs_c']:.2f} | "
-            f"{e['it_med']:.0f} / {e['it_max']} | {e['conv']:.2f} | {rel} | {viol} | {first} |"
-        )
-    for b in batches:
-        by = {e["solver"]: e for e in rows if e["batch"] == b}
-        c = by[f"C osqp eps={opts.tol:g}"]["ms"]
-        ratios = ", ".join(
-            f"{name} {c / e['ms']:.1f}x faster"
-            if e["ms"] < c
-            else f"{name} {e['ms'] / c:.1f}x slower"
-            for name, e in by.items()
-            if name.startswith(("jax", "closed"))
-        )
-        print(f"batch {b}, against C osqp eps={opts.tol:g}: {ratios}")
-    print(f"\ntotal {time.perf_counter() - t_start:.0f} s")
+    batches(sizes, 1 if args.quick else args.reps, 6 if args.quick else args.c_max,
+            args.boxosqp_max)  # fmt: skip
+    segs = args.segments or ([50] if args.quick else [50, 100, 200])
+    lengths(segs, 4 if args.quick else 16, 1 if args.quick else args.reps)
+    print(f"\ntotal {time.perf_counter() - t0:.0f} s")
 
 
 if __name__ == "__main__":
