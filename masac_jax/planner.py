@@ -220,9 +220,11 @@ class HybridPlanner:
         ``obs [N, obs_dim] -> [N, 2]``, or a name of ``masac_jax.frontends.FRONTENDS`` or a
         policy or run directory (``masac_jax.frontends.load_frontend``).
       backend: one of ``qp.METHODS`` (default ``min_snap_corridor``, the paper's method).
-      backend_options: keyword options for ``qp.smooth`` (``half_length=0.05``,
-        ``solver="boxosqp"``, ...); an unknown or bad one raises ``qp.smooth``'s ``ValueError``
-        here, naming it.
+      backend_options: keyword options for ``qp.smooth``, problem or solver ones
+        (``half_length=0.05``, ``separation_margin=0.02``, ...); ``dynamics=False,
+        separation=False`` gives the paper's corridor QP without the world's rows; an unknown or bad
+        one raises ``qp.smooth``'s ``ValueError`` here, naming it.
+      solver: the corridor QP solver, one of ``qp.SOLVERS`` (default: ``qp.SolverOptions``'s).
       env: world parameters other than the team size (default: the policy's observation options
         on the default world); ``num_robots`` is taken from the scene.
       team_sizes: the team sizes the front-end serves (default: any size >= 1).
@@ -238,6 +240,7 @@ class HybridPlanner:
         env: dict[str, Any] | None = None,
         team_sizes: tuple[int, ...] | None = None,
         hold_goal: bool = True,
+        solver: str | None = None,
     ):
         if backend not in qp.METHODS:
             raise ValueError(f"backend must be one of {qp.METHODS}, got {backend!r}")
@@ -249,12 +252,9 @@ class HybridPlanner:
         self.frontend = frontend
         self.backend = backend
         self.backend_options = dict(backend_options or {})
-        # qp.smooth checks its options (for every method alike) before tracing: an abstract call
-        # of the cheapest method runs exactly that check.
-        jax.eval_shape(
-            lambda w: qp.smooth(w, 0.1, method="polyline", **self.backend_options),
-            jax.ShapeDtypeStruct((3, 2), jnp.float32),
-        )
+        if solver is not None:
+            self.backend_options["solver"] = solver
+        self.options, self.solver_options = qp.split_overrides(**self.backend_options)
         self.team_sizes = team_sizes
         self.hold_goal = hold_goal
         self._compiled: dict[tuple[str, int, int], Callable] = {}
@@ -305,11 +305,21 @@ class HybridPlanner:
         reached: jax.Array,
     ) -> PlanResult:
         """The back-end on waypoints ``[B, N, T+1, 2]``; ``reached [B, T, N]`` after each step."""
-        method, opts = self.backend, self.backend_options
         total = float(params.dt) * (wp.shape[-2] - 1)
         metric_times = jnp.asarray(sample_times(total, METRIC_INTERVAL), jnp.float32)
         dense_times = jnp.asarray(sample_times(total, DENSE_INTERVAL), jnp.float32)
-        traj = qp.smooth(wp, params.dt, method=method, **opts)
+        # The plan must be drivable in this world and keep its robots apart; it ends with the
+        # front-end's final velocity (zero for a robot at rest on its goal).
+        end_vel = (wp[..., -1, :] - wp[..., -2, :]) / params.dt
+        traj = qp.smooth(
+            wp,
+            params.dt,
+            method=self.backend,
+            world=params,
+            end_vel=end_vel,
+            options=self.options,
+            solver_options=self.solver_options,
+        )
         pts = traj.evaluate(metric_times)  # [B, N, M, 2] on Table V's grid
         dense = traj.evaluate(dense_times)
         arrival, ever = _first_arrival(reached)

@@ -12,27 +12,36 @@ the equality constraints, (19) the safety-zone boxes, (20)-(21) the comfort and 
 
 from qp.api import smooth
 from qp.metrics import (
+    action_profile,
     cost_comfort,
     cost_energy,
     cost_smooth,
     min_pairwise_distance,
     path_length,
+    step_actions,
     trajectory_metrics,
 )
-from qp.options import METHODS, SOLVERS, SmoothOptions
-from qp.trajectory import SolveStatus, Trajectory
+from qp.options import METHODS, SOLVERS, SmoothOptions, SolverOptions, split_overrides
+from qp.trajectory import Reason, SolveStatus, Trajectory
+from qp.world import WorldModel
 
 __all__ = [
     "METHODS",
     "SOLVERS",
+    "Reason",
     "SmoothOptions",
     "SolveStatus",
+    "SolverOptions",
     "Trajectory",
+    "WorldModel",
+    "action_profile",
     "cost_comfort",
     "cost_energy",
     "cost_smooth",
     "min_pairwise_distance",
     "path_length",
     "smooth",
+    "split_overrides",
+    "step_actions",
     "trajectory_metrics",
 ]
