@@ -31,8 +31,8 @@ import numpy as np
 
 import qp
 from envs import EnvParams, EnvState, MultiRobotEnv, scenarios
+from masac_jax.baselines.orca import world_config
 from masac_jax.evaluate import EVAL_SEED
-from masac_jax.orca import world_config
 from masac_jax.planner import HybridPlanner
 from masac_jax.policy import load_pretrained
 from qp.corridor import build_corridor_qp
@@ -94,7 +94,8 @@ def speed(batches: list[int], reps: int, solver: str | None) -> None:
     starts, goals = _scenes(3, max(batches), 1.0, SEED)
     print(f"device: {jax.devices()[0].device_kind}, jax {jax.__version__}; 3-robot random scenes")
     print(
-        "\n| batch | planner (ms/scene) | front-end only (ms/scene) | RVO2 (ms/scene) | planner / RVO2 |"
+        "\n| batch | planner (ms/scene) | front-end only (ms/scene) | RVO2 (ms/scene) |"
+        " planner / RVO2 |"
     )
     print("|---:|---:|---:|---:|---:|")
     per_scene = {}
@@ -179,7 +180,8 @@ def targets(n: int, half: float, steps: int, num: int, solver: str | None) -> No
         raise AssertionError("the two planners saw different waypoints")
     safe = float(params.safe_distance)
     print(f"\n## {n} robots, arena {2 * half:g} m, {steps} steps: {len(idx)} scenes, "
-          f"{int(keep.sum())} whose waypoints keep {safe} m (planned in {t_new:.1f} s)")  # fmt: skip
+          f"{int(keep.sum())} whose waypoints keep {safe} m "
+          f"(planned in {t_new:.1f} s)")  # fmt: skip
     print("| back-end | scenes broken (of those kept) | min distance (m) | traj. action > 1 |"
           " peak action | traj. speed > max | drive deviation max (m) |")  # fmt: skip
     print("|---|---:|---:|---:|---:|---:|---:|")
@@ -200,7 +202,8 @@ def targets(n: int, half: float, steps: int, num: int, solver: str | None) -> No
         f"{names[i]} {c}" for i, c in enumerate(np.bincount(reason, minlength=6)) if c
     )
     print(f"\nstatus per trajectory ({reason.size}): {counts}; feasible "
-          f"{100 * np.mean(np.asarray(st.feasible)):.1f} %, safe {100 * np.mean(np.asarray(st.safe)):.1f} %,"
+          f"{100 * np.mean(np.asarray(st.feasible)):.1f} %, "
+          f"safe {100 * np.mean(np.asarray(st.safe)):.1f} %,"
           f" relaxed {int(np.sum(st.relaxed))}, crowded {int(np.sum(st.crowded))}, separation row"
           f" binding {int(np.sum(st.separation_active))}; IPM steps median "
           f"{np.median(st.iterations):.0f} / max {int(np.max(st.iterations))}")  # fmt: skip
@@ -213,7 +216,8 @@ def targets(n: int, half: float, steps: int, num: int, solver: str | None) -> No
     rel = j_new[free] / j_paper[free] - 1.0
     if rel.size:
         print(f"snap cost against the paper's QP where no separation row binds ({rel.size} traj.):"
-              f" median {100 * np.median(rel):+.1f} %, within 2 %: {100 * np.mean(rel <= 0.02):.0f} %"
+              f" median {100 * np.median(rel):+.1f} %, "
+              f"within 2 %: {100 * np.mean(rel <= 0.02):.0f} %"
               f" (the world's action rows, not separation, make the difference)")  # fmt: skip
 
 

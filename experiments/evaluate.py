@@ -15,8 +15,9 @@ Writes into ``--out`` (default ``out/eval``):
   (from the fixed evaluation key ``masac_jax.evaluate.EVAL_SEED``, disjoint from every training
   key) for every method of ``--methods`` (empty rows for the paper's learned baselines without a
   front-end here), the spread over the seeds of ``--runs`` and the physical reference; the fixed
-  scenes (Fig. 6 and ``--scenes``); Table V (the back-ends on the waypoints of
-  ``--table5-frontend``'s rollouts of the Fig. 6 scene and of Table III's scenes);
+  scenes (Fig. 6 and ``--scenes``); a large team (``--large`` robots, MASAC in one batched call,
+  with its wall time); Table V (the back-ends on the waypoints of ``--table5-frontend``'s rollouts
+  of the Fig. 6 scene and of Table III's first team size);
 - ``fig6_SCENE.png``: the Fig. 6 scene for each method side by side, with a bar chart of the
   minimum pairwise distances;
 - ``fig7_generalization.png``: the larger scenes for each method, with bar charts of total
@@ -57,7 +58,7 @@ DEFAULT_SCENES = ("one_sided", "bilateral")
 DEFAULT_TEAM_SIZES = (3, 6, 12, 24)
 """Table III's team sizes: random scenes in the 2 m arena for 3 and 6 robots, the 3 m arena for
 12, the same density for 24 (``masac_jax.evaluate.random_case``)."""
-QUICK = {"episodes": 8, "scene_steps": 60, "scene_episodes": 2}
+QUICK = {"episodes": 8, "scene_steps": 60, "scene_episodes": 2, "large": 0, "large_episodes": 2}
 """``--quick``: the settings of a small fast run (the test suite's)."""
 
 
@@ -107,6 +108,8 @@ def run(
     scene_steps: int | None = None,
     scene_episodes: int = 20,
     scene_jitter: float = 0.05,
+    large: int = 100,
+    large_episodes: int = 20,
     table5_frontend: str = "masac",
     backends: tuple[str, ...] | None = None,
     backend_options: dict[str, Any] | None = None,
@@ -130,6 +133,9 @@ def run(
     if scene_steps is not None:
         counts.append(("scene_steps", scene_steps))
     counts += [("team size", n) for n in team_sizes]
+    counts.append(("large_episodes", large_episodes))
+    if large:
+        counts.append(("large", large))
     for name, v in counts:
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ValueError(f"{name} must be an int >= 1, got {v!r}")
@@ -167,7 +173,7 @@ def run(
         )
     }
     fig6_case = next(iter(scene_cases.values()))
-    table5 = [make_case(fig6_scene, base), *table3]
+    table5 = [make_case(fig6_scene, base), table3[0]]
     all_methods = evaluation.make_methods(methods, masac, base)
     t5_method = next(m for m in all_methods if m.name == table5_frontend)
     if not t5_method.implemented:
@@ -211,6 +217,10 @@ def run(
             ),
         },
     }
+    if large and masac is not None:
+        big = make_case("random", base, large, episodes=large_episodes)
+        say(f"{large} robots: {large_episodes} scenes in one batched call")
+        res["large"] = evaluation.large_team(next(m for m in all_methods if m.name == "masac"), big)
     if runs is not None:
         say(f"Table III: {seeds} seed(s) of {runs}")
         res["seeds"] = evaluation.evaluate_seeds(Path(runs), seeds, table3)
@@ -292,6 +302,19 @@ def _parser():
         help="uniform noise (m) on the fixed scenes' starts and goals (default 0.05; 0: exact)",
     )
     ap.add_argument(
+        "--large",
+        type=int,
+        default=None,
+        help="a large team: MASAC on random scenes of this many robots at the 12-robot density, "
+        "in one batched call, timed (default 100; 0: none; --quick: 0)",
+    )
+    ap.add_argument(
+        "--large-episodes",
+        type=int,
+        default=None,
+        help="scenes of the large team (default 20)",
+    )
+    ap.add_argument(
         "--table5-frontend",
         default="masac",
         help="the method whose waypoints Table V smooths (default masac)",
@@ -334,6 +357,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         scene_steps=pick(a.scene_steps, "scene_steps", None),
         scene_episodes=pick(a.scene_episodes, "scene_episodes", 20),
         scene_jitter=a.scene_jitter,
+        large=pick(a.large, "large", 100),
+        large_episodes=pick(a.large_episodes, "large_episodes", 20),
         table5_frontend=a.table5_frontend,
         backends=tuple(split_names(a.backends)) if a.backends else None,
         backend_options=solver_options(a) or None,

@@ -123,6 +123,34 @@ def run_episodes(method: Method, case: Case) -> Episodes:
     return Episodes(starts, goals, r.pos, r.reached, r.min_distance, m)
 
 
+def large_team(method: Method, case: Case) -> dict[str, Any]:
+    """``method`` on every scene of a large-team ``case`` as one batched, jitted call: Table III's
+    summary, the straight-line reference, and the wall times of compiling and of running it."""
+    import time
+
+    from masac_jax.frontends import as_controller
+
+    starts, goals = scene_batch(case)
+    keys = _rollout_keys(case.episodes)
+    run = jax.jit(_episodes_fn(as_controller(method.frontend, case.params), case.params))
+    t0 = time.perf_counter()
+    compiled = run.lower(starts, goals, keys).compile()
+    t1 = time.perf_counter()
+    r, m = jax.block_until_ready(compiled(starts, goals, keys))
+    t2 = time.perf_counter()
+    r, m = jax.tree.map(np.asarray, (r, m))
+    return {
+        **case.describe(),
+        "method": method.name,
+        "label": method.label,
+        "compile_s": t1 - t0,
+        "run_s": t2 - t1,
+        "device": jax.devices()[0].device_kind,
+        "reference": reference_summary(starts, goals, case.params),
+        "summary": summarize(Episodes(starts, goals, r.pos, r.reached, r.min_distance, m)),
+    }
+
+
 def _first_arrival(reached: np.ndarray) -> np.ndarray:
     """Steps to first arrival ``[..., N]`` of ``reached [..., T, N]`` (``T`` if never)."""
     t = reached.shape[-2]

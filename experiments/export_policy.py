@@ -4,11 +4,12 @@
 
 Writes ``actor_params.npz``, ``policy.json`` and ``eval.json``: the deterministic policy's Table III
 metrics on 100 test scenes of each of ``REPORT_CASES`` (random scenes of 3, 6 and 12 robots and
-the jittered fixed scenes).
+the jittered fixed scenes), drawn from the test key, disjoint from the validation scenes the run
+selected on. By default the checkpoint is the kept one with the best validation score (the mean
+over seeds of success minus collision share, the checkpointer's own criterion, read from the run's
+``eval.csv``) and the seed the best one on validation at that checkpoint.
 ``--out`` is required, so the shipped policy (``masac_jax/pretrained``) is replaced only when
-asked for by name. The shipped policy was produced by ``python -m experiments.train --preset cpu
---seeds 1 --out runs/cpu --eval-every-chunks 4`` followed by ``python -m
-experiments.export_policy runs/cpu --step 96 --out masac_jax/pretrained``.
+asked for by name.
 """
 
 from __future__ import annotations
@@ -17,8 +18,10 @@ import json
 from pathlib import Path
 
 import jax
+import numpy as np
 
 from experiments._cli import command, parser
+from masac_jax.checkpoint import Checkpointer
 from masac_jax.evaluate import CASES, evaluate_case
 from masac_jax.policy import Policy, load_policy
 
@@ -36,15 +39,55 @@ def policy_report(policy: Policy, episodes: int = 100, split: str = "test") -> d
             lambda c=name, b=base: evaluate_case(policy.controller, c, b, episodes, split)
         )()
         out[name] = {k: float(v) for k, v in m.items()}
-        out[name].update(episodes=episodes, split=split)
+        out[name].update(
+            episodes=episodes,
+            split=split,
+            scenario=case.scenario,
+            num_robots=case.num_robots,
+            arena_half_size=case.arena_half_size,
+            episode_length=case.episode_length,
+            jitter=case.jitter,
+        )
     return out
+
+
+def select_on_validation(run_dir: Path) -> tuple[int, int]:
+    """``(step, seed)``: the kept checkpoint with the best mean validation score over seeds, and
+    the best seed there (score: success minus collision share, as in ``eval.csv``)."""
+    import csv
+
+    with Checkpointer(run_dir / "checkpoints") as ck:
+        steps = ck.steps()
+    path = run_dir / "eval.csv"
+    if not steps or not path.exists():
+        raise FileNotFoundError(f"{run_dir}: no checkpoints or no eval.csv to select on")
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    score: dict[int, dict[int, float]] = {}
+    for r in rows:
+        step = int(r["chunk"]) + 1  # eval.csv counts chunks from 0, checkpoints from 1
+        if step in steps:
+            sc = float(r["success"]) - float(r["collision_episode"])
+            score.setdefault(step, {})[int(r["seed"])] = sc
+    if not score:
+        raise FileNotFoundError(f"{run_dir}: eval.csv has no row of a kept checkpoint {steps}")
+    step = max(score, key=lambda s: (np.mean(list(score[s].values())), s))
+    seed = max(score[step], key=lambda k: (score[step][k], -k))
+    return step, seed
 
 
 def _parser():
     ap = parser("export_policy", __doc__)
     ap.add_argument("run_dir", type=Path, help="a training run directory")
-    ap.add_argument("--seed", type=int, default=None, help="default: the best seed of eval.json")
-    ap.add_argument("--step", type=int, default=None, help="checkpoint (chunk); default: latest")
+    ap.add_argument(
+        "--seed", type=int, default=None, help="default: the best seed on validation there"
+    )
+    ap.add_argument(
+        "--step",
+        type=int,
+        default=None,
+        help="checkpoint (chunk); default: the best kept one on validation (mean over seeds)",
+    )
     ap.add_argument(
         "--out", type=Path, required=True, help="the policy directory to write (required)"
     )
@@ -53,7 +96,12 @@ def _parser():
 
 def main(argv: list[str] | None = None) -> dict:
     args = _parser().parse_args(argv)
-    policy = load_policy(args.run_dir, args.seed, args.step)
+    step, seed = args.step, args.seed
+    if step is None or seed is None:
+        best_step, best_seed = select_on_validation(args.run_dir)
+        step = best_step if step is None else step
+        seed = best_seed if seed is None else seed
+    policy = load_policy(args.run_dir, seed, step)
     report = policy_report(policy)
     policy.save(args.out)
     run_cfg = json.loads((args.run_dir / "config.json").read_text())["config"]
@@ -67,12 +115,15 @@ def main(argv: list[str] | None = None) -> dict:
             indent=2,
         )
     )
-    r = report["random"]
     print(
-        f"exported {args.run_dir} seed {policy.info['seed']} (chunk {policy.info['chunk']}) to "
-        f"{args.out}: random success {r['success']:.2f}, collision episodes "
-        f"{r['collision_episode']:.2f}"
+        f"exported {args.run_dir} seed {policy.info['seed']} "
+        f"(chunk {policy.info['chunk']}) to {args.out}:"
     )
+    for name, r in report.items():
+        print(
+            f"  {name}: success {r['success']:.3f}, collision episodes "
+            f"{r['collision_episode']:.3f}, pair-steps {r['collisions']:.0f}"
+        )
     return report
 
 

@@ -94,7 +94,7 @@ def _method_table(
     ]
     for name, m in res["methods"].items():
         if not m["implemented"]:
-            lines.append(f"| {m['label']} | not implemented yet" + " |" * len(columns))
+            lines.append(f"| {m['label']} | no trained policy shipped" + " |" * len(columns))
         elif name in case["methods"]:
             lines.append(f"| {m['label']} | {row(case['methods'][name])} |")
     return lines
@@ -110,6 +110,33 @@ TABLE3_COLUMNS = (
 )
 
 
+def _success(m: dict[str, Any]) -> str:
+    """Success with its binomial standard error over the episodes, in percent."""
+    p, n = m["success"], m["episodes"]
+    return f"{100 * p:.1f} % (± {100 * math.sqrt(p * (1 - p) / n):.1f})"
+
+
+def large_md(res: dict[str, Any]) -> str:
+    """The large team: one batched call, its metrics and wall time."""
+    big = res.get("large")
+    if not big:
+        return "No large team was evaluated (`--large 0`)."
+    m, ref = big["summary"], big["reference"]
+    return "\n".join(
+        [
+            f"**{_caption(big)}; {big['label']}, one batched call: {big['run_s']:.1f} s to run "
+            f"(plus {big['compile_s']:.1f} s to compile) on {big['device']}**",
+            "",
+            "| Success | Robots at their goal | Collisions: pair-steps (episodes with any) | "
+            "Avg total time (steps) | Straight-line total time (steps) | Min distance (m) |",
+            "|---:|---:|---:|---:|---:|---:|",
+            f"| {_success(m)} | {100 * m['reached_fraction']:.1f} % | {m['collisions']:.0f} "
+            f"({100 * m['collision_episodes']:.0f} %) | {m['total_time']:.1f} | "
+            f"{ref['total_time']:.1f} | {m['min_distance']:.3f} |",
+        ]
+    )
+
+
 def table3_md(res: dict[str, Any]) -> str:
     """Table III for every random-scene case: one row per method, the spread over a training
     run's seeds, and the straight-line reference."""
@@ -118,7 +145,7 @@ def table3_md(res: dict[str, Any]) -> str:
         return (
             f"{m['total_distance']:.3f} | {m['total_time']:.2f} | {m['total_reward']:.2f} | "
             f"{m['collisions']:.0f} ({100 * m['collision_episodes']:.0f} %) | "
-            f"{100 * m['success']:.1f} % | {m['min_distance']:.3f}"
+            f"{_success(m)} | {m['min_distance']:.3f}"
         )
 
     out = []
@@ -162,7 +189,14 @@ def seeds_md(res: dict[str, Any]) -> str:
                 f"({100 * m['collision_episodes']:.0f} %) | {100 * m['success']:.1f} % | "
                 f"{m['min_distance']:.3f} |"
             )
-        out.append("")
+        sp = seeds["spread"]
+        out += [
+            f"| mean ± std | {_pm(sp['total_distance'])} | {_pm(sp['total_time'], '.2f')} | "
+            f"{_pm(sp['total_reward'], '.2f')} | {_pm(sp['collisions'], '.1f')} "
+            f"({_pm(sp['collision_episodes'], '.1f', 100)} %) | "
+            f"{_pm(sp['success'], '.1f', 100)} % | {_pm(sp['min_distance'])} |",
+            "",
+        ]
     return "\n".join(out).rstrip() or "No training run was evaluated (`--runs`)."
 
 
@@ -252,18 +286,25 @@ def paper_table5_md(res: dict[str, Any] | None = None) -> str:
 
 
 def pretrained_md(ev: dict[str, Any]) -> str:
-    """The shipped policy's own evaluation (its ``eval.json``), one row per scene set."""
+    """The shipped policy's own evaluation (its ``eval.json``), one row per case."""
     src = ev["source"]
     lines = [
         f"**The shipped policy: run {src['run_dir']}, seed {src['seed']}, checkpoint chunk "
-        f"{src['chunk']}; {ev['train_config']['env']['episode_length']}-step episodes**",
+        f"{src['chunk']}; test scenes**",
         "",
         "| Scenes | Success | Episodes with a collision | Collision pair-steps | "
         "Avg total distance (m) | Avg total time (steps) | Min distance (m) |",
         "|---|---:|---:|---:|---:|---:|---:|",
     ]
     for name, m in ev["metrics"].items():
-        scenes = f"{m['episodes']} random" if name == "random" else f"{name} ({m['episodes']})"
+        if "scenario" in m:
+            what = "random" if m["scenario"] == "random" else f"{m['scenario']}, jittered"
+            scenes = (
+                f"{name}: {m['episodes']} {what}, {m['num_robots']} robots, "
+                f"{2 * m['arena_half_size']:.2f} m, {m['episode_length']} steps"
+            )
+        else:
+            scenes = f"{name} ({m['episodes']})"
         lines.append(
             f"| {scenes} | {100 * m['success']:.0f} % | {100 * m['collision_episode']:.0f} % | "
             f"{m['collisions']:.0f} | {m['total_distance']:.2f} | {m['total_time']:.1f} | "
@@ -288,6 +329,7 @@ TABLES: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
     "table3": ("evaluate", table3_md),
     "seeds": ("evaluate", seeds_md),
     "scenes": ("evaluate", scenes_md),
+    "large": ("evaluate", large_md),
     "table5": ("evaluate", table5_md),
     "paper_table3": ("evaluate", paper_table3_md),
     "paper_table5": ("evaluate", paper_table5_md),
@@ -350,6 +392,10 @@ def tables_markdown(res: dict[str, Any]) -> str:
         "## The fixed scenes (Fig. 6, Fig. 7)",
         "",
         scenes_md(res),
+        "",
+        "## A large team",
+        "",
+        large_md(res),
         "",
         "## Table V",
         "",

@@ -834,8 +834,11 @@ def _ipm_run(g, rows: Rows, j_half0, state: _IPMState, steps: int, tol: float) -
 
 IPM_STAGES = ((16, 1), (16, 4), (None, 16))
 """Compaction schedule of the interior-point method: (Newton steps, fraction 1/f of the group
-still iterated); the last stage runs up to ``ipm_max_iter`` in all. Measured: the median problem
+still iterated, at least ``IPM_MIN_KEEP``); the last stage runs up to ``ipm_max_iter`` in all. Measured: the median problem
 needs 8-16 steps, the slowest about 35."""
+IPM_MIN_KEEP = 8
+"""Every stage and the crossover keep at least this many problems (all of a smaller group), so a
+single scene's robots are all iterated to ``ipm_max_iter``."""
 
 
 def _ipm_group(g, rows: Rows, x0, j_half0, opts: SolverOptions) -> QPResult:
@@ -851,7 +854,7 @@ def _ipm_group(g, rows: Rows, x0, j_half0, opts: SolverOptions) -> QPResult:
         if steps <= 0:
             break
         used += steps
-        k = max(1, b // frac)
+        k = min(b, max(IPM_MIN_KEEP, b // frac))
         if k >= b:
             state = _ipm_run(g, rows, j_half0, state, steps, opts.tol)
             continue
@@ -868,7 +871,7 @@ def _ipm_group(g, rows: Rows, x0, j_half0, opts: SolverOptions) -> QPResult:
     if opts.polish_max_active:
         # Crossover: the exact optimum on the interior point's active set, for the (at most
         # 1/8 of the group) problems the interior point did not certify, gathered.
-        k = max(1, b // 8)
+        k = min(b, max(IPM_MIN_KEEP, b // 8))
         _, idx = jax.lax.top_k((~(done | state.infeas)).astype(jnp.int32), k)
         sub = jax.tree.map(lambda a: a[idx], rows)
         vr = virtual(sub)

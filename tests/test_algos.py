@@ -135,9 +135,9 @@ def test_maac_counterfactual_baseline_marginalizes_own_action():
     b, direct = both(batch)
     moved = batch.replace(action=batch.action.at[:, 0].set(-batch.action[:, 0]))
     b2, _ = both(moved)
-    np.testing.assertallclose(b[:, 0], b2[:, 0], atol=1e-6)
+    np.testing.assert_allclose(b[:, 0], b2[:, 0], atol=1e-6)
     assert not np.allclose(b[:, 1:], b2[:, 1:], atol=1e-6)
-    np.testing.assertallclose(b, direct, atol=1e-5)
+    np.testing.assert_allclose(b, direct, atol=1e-5)
 
 
 @pytest.mark.parametrize("name", sorted(BASELINES))
@@ -164,8 +164,13 @@ TWO_ROBOTS = EvalCase("random", 2, 0.6, 30)
 @pytest.mark.parametrize("name", ["masac", "maddpg", "matd3", "maac"])
 def test_learner_learns_two_robot_task_with_interaction(name):
     """Two robots in a 1.2 m arena (they meet in most scenes), 48k env steps, 12k updates.
-    Measured on validation scenes at this budget: 0.81-0.94 success for the four learners."""
+    Measured on validation scenes at this budget, with the mild penalties below: 0.81-0.94
+    success for the four learners."""
     env = PRESETS["cpu"].env.replace(
+        collision_penalty=-2.0,
+        margin_penalty=-0.2,
+        margin_slope=1.0,
+        observe_neighbor_gap=False,
         num_robots=2,
         min_team_size=0,
         density_min=0.0,

@@ -155,9 +155,9 @@ def test_quick_run_writes_tables_json_and_figures(quick):
     for text in (
         "| MASAC (tiny) |",
         "| ORCA (RVO2 defaults, perfect sensing) |",
-        "| MADDPG | not implemented yet |",
-        "| MATD3 | not implemented yet |",
-        "| MAAC | not implemented yet |",
+        "| MADDPG | no trained policy shipped |",
+        "| MATD3 | no trained policy shipped |",
+        "| MAAC | no trained policy shipped |",
         "| Physical reference: straight line at full acceleration",
         "mean ± std over 2 seed(s)",
         "**bilateral(12), 2 episodes, arena half-size 1.22 m, 60-step episodes**",
