@@ -104,7 +104,7 @@ def curves(rows: list[dict[str, str]], key: str) -> tuple[np.ndarray, np.ndarray
 
 
 metrics, evals = read("metrics.csv"), read("eval.csv")
-slots = sorted(int(k.split("_")[1]) for k in metrics[0] if k.startswith("alpha_"))
+slots = sorted(int(k[6:]) for k in metrics[0] if k.startswith("alpha_") and k[6:].isdigit())
 steps, ret = curves(metrics, "return")
 members = len(alphas) * seeds
 chunk_steps = config["iters_per_chunk"] * config["num_envs"] * config["steps_per_iter"] * members

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import qp
-from envs import EnvParams, EnvState, MultiRobotEnv, scenarios
+from envs import EnvParams, MultiRobotEnv, scenarios
 from masac_jax.baselines.orca import world_config
 from masac_jax.evaluate import EVAL_SEED
 from masac_jax.planner import HybridPlanner
@@ -131,7 +131,7 @@ def _drive_deviation(traj: qp.Trajectory, params: EnvParams) -> np.ndarray:
     start = traj.evaluate(jnp.zeros(1))[..., 0, :]  # [B, N, 2]
 
     def drive(p0, acts):
-        st = EnvState(pos=p0, vel=jnp.zeros_like(p0), goal=p0, time=jnp.zeros((), jnp.int32))
+        _, st = env.init_state(p0, p0, params)
 
         def step(st, a):
             _, st, *_ = env.step_env(None, st, a, params)

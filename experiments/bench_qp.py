@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import qp
-from envs import EnvParams, EnvState, MultiRobotEnv, scenarios
+from envs import EnvParams, MultiRobotEnv, scenarios
 from masac_jax.planner import HybridPlanner
 from masac_jax.policy import load_pretrained
 from qp.corridor import Static
@@ -135,7 +135,7 @@ def _saturated(steps: int) -> np.ndarray:
     t = np.arange(steps) * DT
     a = np.stack([np.sign(np.sin(2 * np.pi * t / 3.1)), np.sign(np.cos(2 * np.pi * t / 4.3))], -1)
     p0 = jnp.zeros((1, 2))
-    state = EnvState(pos=p0, vel=jnp.zeros_like(p0), goal=p0, time=jnp.int32(0))
+    _, state = env.init_state(p0, p0, params)
 
     def step(st, act):
         _, st, *_ = env.step_env(None, st, act[None], params)

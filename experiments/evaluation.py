@@ -258,10 +258,12 @@ def evaluate_seeds(run_dir: Path, seeds: int, cases: Sequence[Case]) -> dict[str
     for case in cases:
         starts, goals = scene_batch(case)
         keys = _rollout_keys(case.episodes)
+        # the same scenes, in the world the run's own policy observes and moves in
+        params = case.params.replace(**p0.env_fields)
 
-        def one(actor_params, case=case, starts=starts, goals=goals, keys=keys):
+        def one(actor_params, params=params, starts=starts, goals=goals, keys=keys):
             pol = p0.with_params(actor_params)
-            return _episodes_fn(as_controller(pol, case.params), case.params)(starts, goals, keys)
+            return _episodes_fn(as_controller(pol, params), params)(starts, goals, keys)
 
         r, m = jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(stacked))
         per_seed = [

@@ -322,7 +322,10 @@ def ablation_md(notebook: dict[str, Any]) -> str:
             if heads:
                 rows = itertools.takewhile(lambda x: x.startswith("|"), lines[heads[0] :])
                 return "\n".join(rows)
-    raise ValueError("the alpha-init notebook holds no output table (execute it first)")
+    return (
+        "The committed notebook holds no executed output: run the ablation and execute it "
+        "(the commands above) to fill this table."
+    )
 
 
 TABLES: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {

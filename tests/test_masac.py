@@ -143,10 +143,10 @@ def test_actor_loss_replaces_only_own_action(critic):
 
     moved = batch.action.at[:, 0].set(-batch.action[:, 0])
     q0, q1 = q_own(batch.action), q_own(moved)
-    np.testing.assertallclose(q0[..., 0], q1[..., 0], atol=1e-6)
+    np.testing.assert_allclose(q0[..., 0], q1[..., 0], atol=1e-6)
     assert not np.allclose(q0[..., 1:], q1[..., 1:], atol=1e-6)
     # and q_own with fresh == stored is the plain Q of the joint action
-    np.testing.assertallclose(
+    np.testing.assert_allclose(
         jax.jit(critics.q_own)(st.critic_params, inp, batch.action, batch.action),
         jax.jit(critics.q)(st.critic_params, inp, batch.action),
         atol=1e-5,
@@ -178,10 +178,10 @@ def test_masked_slot_never_changes_actor_or_critic_output(critic):
     q = jax.jit(critics.q)(st.critic_params, inp, b.action)
     q2 = jax.jit(critics.q)(st.critic_params, garbage, action2)
     keep = np.broadcast_to(np.asarray(act), q.shape)
-    np.testing.assertallclose(np.asarray(q)[keep], np.asarray(q2)[keep], atol=1e-5)
+    np.testing.assert_allclose(np.asarray(q)[keep], np.asarray(q2)[keep], atol=1e-5)
     a1 = jax.jit(algo.actors.deterministic)(st.actor_params, inp.obs)
     a2 = jax.jit(algo.actors.deterministic)(st.actor_params, garbage.obs)
-    np.testing.assertallclose(a1[act], a2[act], atol=1e-6)
+    np.testing.assert_allclose(a1[act], a2[act], atol=1e-6)
 
 
 @pytest.mark.parametrize("critic", LOCAL)
@@ -198,7 +198,7 @@ def test_local_critic_follows_a_swap_of_two_robots(critic):
     inp_p = CriticInput(*(sw(x) for x in inp))
     q = jax.jit(critics.q)(st.critic_params, inp, b.action)
     qp = jax.jit(critics.q)(st.critic_params, inp_p, sw(b.action))
-    np.testing.assertallclose(qp, q[..., perm], atol=1e-5)
+    np.testing.assert_allclose(qp, q[..., perm], atol=1e-5)
     assert not np.allclose(q[..., 0], q[..., 1], atol=1e-4)  # the two robots do differ
 
 
@@ -214,7 +214,7 @@ def test_attention_weights_sum_to_one_over_active_others():
     assert np.all(w[:, ~np.broadcast_to(others, w.shape[1:])] == 0)
     rows = w.sum(-1)  # [2, B, H, N]
     has = (act.sum(-1)[:, None, None] > 1) & act[:, None, :]
-    np.testing.assertallclose(rows[:, np.broadcast_to(has, rows.shape[1:])], 1.0, atol=1e-5)
+    np.testing.assert_allclose(rows[:, np.broadcast_to(has, rows.shape[1:])], 1.0, atol=1e-5)
 
 
 def test_temperature_moves_towards_target_entropy():
@@ -304,7 +304,7 @@ def test_trainer_stores_terminated_and_pre_reset_next_state():
             vel=jnp.asarray(d.next_vel[end][w]),
             goal=jnp.asarray(d.goal[end][w]),
         )
-        np.testing.assertallclose(env.get_obs(st, cfg.env), d.next_obs[end][w], atol=1e-6)
+        np.testing.assert_allclose(env.get_obs(st, cfg.env), d.next_obs[end][w], atol=1e-6)
 
 
 def test_vmap_over_seeds_and_alpha_init(tiny_run):
@@ -348,11 +348,11 @@ def test_evaluate_uses_validation_scenes_and_deterministic_actions(tiny_run):
     m_test = evaluate_case(det, "random3", TINY.env, TINY.eval_episodes, split="test")
     m_smp = evaluate_case(sampled, "random3", TINY.env, TINY.eval_episodes, split="val")
     for k in ("success", "total_distance", "total_time", "collisions", "min_distance"):
-        np.testing.assertallclose(ev[f"random3/{k}"], m_det[k], rtol=1e-6)
-        np.testing.assertallclose(ev[k], m_det[k], rtol=1e-6)  # one case: mean = the case
+        np.testing.assert_allclose(ev[f"random3/{k}"], m_det[k], rtol=1e-6)
+        np.testing.assert_allclose(ev[k], m_det[k], rtol=1e-6)  # one case: mean = the case
     assert float(ev["total_distance"]) != float(m_smp["total_distance"])
     assert float(ev["total_distance"]) != float(m_test["total_distance"])  # other scenes
-    np.testing.assertallclose(ev["score"], ev["success"] - ev["collision_episode"])
+    np.testing.assert_allclose(ev["score"], ev["success"] - ev["collision_episode"])
 
 
 def test_tiny_mixed_team_training_run():

@@ -61,9 +61,12 @@ def test_batch_equals_unbatched_and_no_recompile(batch):
 
 
 def test_plan_reports_the_back_ends_own_result(batch):
-    """The trajectories and solver status are qp.smooth's on the planner's waypoints."""
-    _, _, _, res = batch
-    direct = qp.smooth(res.waypoints, 0.1)
+    """The trajectories and solver status are qp.smooth's on the planner's waypoints, in the
+    planner's world, ending at the front-end's final velocity."""
+    planner, _, _, res = batch
+    wp = res.waypoints
+    end_vel = (wp[..., -1, :] - wp[..., -2, :]) / 0.1  # the front-end's final velocity
+    direct = qp.smooth(wp, 0.1, world=planner.env_params(3), end_vel=end_vel)
     np.testing.assert_allclose(res.trajectory.coeffs, direct.coeffs, atol=1e-5)
     for name in ("converged", "fallback", "infeasible"):
         np.testing.assert_array_equal(getattr(res.status, name), getattr(direct.status, name))

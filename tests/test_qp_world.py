@@ -14,7 +14,7 @@ import pytest
 from qp_reference import coefficients, osqp_solve, problem, snap_cost_of
 
 import qp
-from envs import EnvParams, EnvState, MultiRobotEnv
+from envs import EnvParams, MultiRobotEnv
 from qp import polygon, separation
 from qp.corridor import Static
 from qp.rows import RowKind
@@ -48,7 +48,7 @@ def bang_team() -> np.ndarray:
     ay = np.where(t < 0.6, 1.0, np.where(t < 1.2, -1.0, np.where(t < 1.8, 0.5, -0.5)))
     acts = np.stack([np.stack([ax, ay], -1), np.stack([-ay, ax], -1), np.stack([ay, -ax], -1)], 1)
     start = jnp.asarray([[-0.8, -0.8], [0.8, -0.8], [0.0, 0.6]], jnp.float32)
-    state = EnvState(pos=start, vel=jnp.zeros_like(start), goal=start, time=jnp.int32(0))
+    _, state = env.init_state(start, start, WORLD)
 
     def step(st, a):
         _, st, *_ = env.step_env(None, st, a, WORLD)
@@ -122,7 +122,7 @@ def test_world_driven_by_step_actions_follows_the_plan(bang):
     assert float(jnp.max(jnp.abs(actions))) <= 1.0 + SLACK
     env = MultiRobotEnv()
     start = plan.evaluate(jnp.zeros(1))[:, 0]
-    state = EnvState(pos=start, vel=jnp.zeros_like(start), goal=start, time=jnp.int32(0))
+    _, state = env.init_state(start, start, WORLD)
 
     def step(st, a):
         _, st, *_ = env.step_env(None, st, a, WORLD)

@@ -157,7 +157,7 @@ def test_resume_rejects_a_flag_that_changes_the_config(straight_run, tmp_path):
     shutil.copytree(out, other)
     with pytest.raises(ValueError, match=r"batch_size \(config.json: 32, now: 16\)"):
         _cli(other, "--resume", "--batch-size", "16")
-    with pytest.raises(ValueError, match=r"num_seeds \(config.json: 2, now: 3\)"):
+    with pytest.raises(ValueError, match=r"seeds \(config.json: 2, now: 3\)"):
         _cli(other, "--resume", seeds=3)
     with pytest.raises(ValueError, match=r"preset \(config.json: 'cpu', now: 'paper'\)"):
         train_cli.parse(["--resume", "--out", str(other), "--preset", "paper"])
@@ -404,7 +404,7 @@ def test_two_processes_refuse_seeds_they_cannot_split(tmp_path):
     runs = _processes(tmp_path / "odd", seeds=3, timeout=120)
     for code, output in runs:
         assert code != 0
-        assert "--seeds 3 is not a multiple of the 2 devices of the 2 processes" in output
+        assert "--seeds 3 (3 members) is not a multiple of the 2 devices of the 2 processes" in output
     assert not (tmp_path / "odd" / "metrics.csv").exists()
 
 
