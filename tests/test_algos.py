@@ -209,3 +209,24 @@ def test_learner_learns_two_robot_task_with_interaction(name):
     assert float(before["success"]) < 0.1
     assert float(after["success"]) >= 0.5, after
     assert float(after["collision_episode"]) <= 0.25, after
+
+
+@pytest.mark.parametrize("name", sorted(BASELINES))
+def test_learner_state_checkpoints_and_resumes_bit_identical(name, tmp_path):
+    """A learner's whole training state goes through the checkpointer unchanged, and a chunk
+    trained after the restore equals the chunk trained without it."""
+    from masac_jax.checkpoint import Checkpointer
+    from masac_jax.config import config_to_dict
+
+    cfg = _cfg(name)
+    tr = make_train(cfg)
+    hp = cfg.default_hparams()
+    chunk = jax.jit(tr.chunk)
+    ts = jax.jit(tr.warmup)(jax.jit(tr.init)(jax.random.PRNGKey(0), hp), hp)
+    ts, _ = chunk(ts, hp)
+    meta = {"config": config_to_dict(cfg), "num_seeds": 1}
+    with Checkpointer(tmp_path / "ck") as ck:
+        ck.save(1, ts, meta, {"eval_score": 0.0})
+        step, back = ck.restore(jax.eval_shape(lambda: ts), meta)
+    assert step == 1 and allclose(back, ts, atol=0)
+    assert allclose(chunk(back, hp)[0], chunk(ts, hp)[0], atol=0)
