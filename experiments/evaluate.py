@@ -50,10 +50,10 @@ from experiments.paper import NOT_IMPLEMENTED
 
 __all__ = ["DEFAULT_METHODS", "METHODS", "QUICK", "cli", "main", "run"]
 
-METHODS = ("masac", "orca", "orca_tuned", "scripted") + NOT_IMPLEMENTED
+METHODS = ("masac", "masac_filtered", "orca", "orca_tuned", "scripted") + NOT_IMPLEMENTED
 """Methods ``--methods`` accepts; the paper's learned baselines without a front-end give empty
 rows."""
-DEFAULT_METHODS = ("masac", "orca", "orca_tuned") + NOT_IMPLEMENTED
+DEFAULT_METHODS = ("masac", "masac_filtered", "orca", "orca_tuned") + NOT_IMPLEMENTED
 DEFAULT_SCENES = ("one_sided", "bilateral")
 DEFAULT_TEAM_SIZES = (3, 6, 12, 24)
 """Table III's team sizes: random scenes in the 2 m arena for 3 and 6 robots, the 3 m arena for
@@ -160,7 +160,8 @@ def run(
         if progress:
             print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", flush=True)
 
-    masac = _masac_frontend(policy_dir, runs) if "masac" in methods else None
+    wants_masac = {"masac", "masac_filtered"} & set(methods)
+    masac = _masac_frontend(policy_dir, runs) if wants_masac else None
     base = masac[0].env_params(1) if masac is not None else EnvParams(num_robots=1)
     table3 = [make_case("random", base, n, episodes=episodes) for n in team_sizes]
     scene_cases = {

@@ -71,19 +71,30 @@ class Episodes:
 def make_methods(
     names: Sequence[str], masac: tuple[Any, str] | None, params: Any = None
 ) -> list[Method]:
-    """Methods by name: ``masac`` is the given ``(front-end, label)``; a name of
+    """Methods by name: ``masac`` is the given ``(front-end, label)``, ``masac_filtered`` its
+    actions through ``masac_jax.safety.SafetyFilter`` (ORCA half-planes on each robot's own
+    observation); a name of
     ``masac_jax.frontends.FRONTENDS`` is that front-end, built for the world ``params``; a name
     of ``paper.NOT_IMPLEMENTED`` an empty row. Raises ``ValueError`` for any other name, listing
     the valid ones."""
     from masac_jax.frontends import FRONTENDS, load_frontend
 
-    valid = ("masac",) + tuple(n for n in FRONTENDS if n != "pretrained") + NOT_IMPLEMENTED
+    valid = (
+        ("masac", "masac_filtered")
+        + tuple(n for n in FRONTENDS if n != "pretrained")
+        + NOT_IMPLEMENTED
+    )
     out = []
     for name in names:
+        if name in ("masac", "masac_filtered") and masac is None:
+            raise ValueError(f"method {name!r} needs a MASAC front-end")
         if name == "masac":
-            if masac is None:
-                raise ValueError("method 'masac' needs a MASAC front-end")
             out.append(Method(name, masac[1], masac[0]))
+        elif name == "masac_filtered":
+            from masac_jax.safety import SafetyFilter
+
+            label = f"{masac[1]} + safety filter (ORCA half-planes on local observations)"
+            out.append(Method(name, label, SafetyFilter(masac[0], params)))
         elif name in FRONTENDS and name != "pretrained":
             frontend, label = load_frontend(name, params)
             out.append(Method(name, label, frontend))

@@ -20,6 +20,7 @@ __all__ = [
 
 METHOD_NAMES = {
     "masac": "MASAC",
+    "masac_filtered": "MASAC + filter",
     "orca": "ORCA",
     "orca_tuned": "ORCA tuned",
     "scripted": "Scripted",

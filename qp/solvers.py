@@ -834,8 +834,8 @@ def _ipm_run(g, rows: Rows, j_half0, state: _IPMState, steps: int, tol: float) -
 
 IPM_STAGES = ((16, 1), (16, 4), (None, 16))
 """Compaction schedule of the interior-point method: (Newton steps, fraction 1/f of the group
-still iterated, at least ``IPM_MIN_KEEP``); the last stage runs up to ``ipm_max_iter`` in all. Measured: the median problem
-needs 8-16 steps, the slowest about 35."""
+still iterated, at least ``IPM_MIN_KEEP``); the last stage runs up to ``ipm_max_iter`` in all.
+Measured: the median problem needs 8-16 steps, the slowest about 35."""
 IPM_MIN_KEEP = 8
 """Every stage and the crossover keep at least this many problems (all of a smaller group), so a
 single scene's robots are all iterated to ``ipm_max_iter``."""

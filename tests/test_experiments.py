@@ -25,7 +25,7 @@ NOTEBOOK = ROOT / "experiments" / "alpha_ablation.ipynb"
 # The quick run below skips a few parts to stay fast (each costs compile time, not new code):
 # ORCA with WORLD_TUNED (the same controller, other settings), the one_sided scene and two of the
 # four back-ends. Its Fig. 6 scene is bilateral (12 robots, their 1.22 m arena), Fig. 7's crossing.
-METHODS = "masac,orca,maddpg,matd3,maac"
+METHODS = "masac,masac_filtered,orca,maddpg,matd3,maac"
 FIG6 = "bilateral"
 SCENES = "crossing"
 BACKENDS = "polyline,min_snap_corridor"
@@ -130,7 +130,11 @@ def test_quick_run_writes_tables_json_and_figures(quick):
         "table5": ["bilateral-12-100", "random-3-50"],
     }
     t3 = data["cases"]["random-3-50"]
-    assert t3["episodes"] == ev.QUICK["episodes"] and set(t3["methods"]) == {"masac", "orca"}
+    assert t3["episodes"] == ev.QUICK["episodes"] and set(t3["methods"]) == {
+        "masac",
+        "masac_filtered",
+        "orca",
+    }
     for met in t3["methods"].values():
         assert 0.0 <= met["success"] <= 1.0
         # No controller beats the dominant-axis bound of the physical reference.
@@ -154,14 +158,16 @@ def test_quick_run_writes_tables_json_and_figures(quick):
     assert md == report.tables_markdown(data)
     for text in (
         "| MASAC (tiny) |",
+        "| MASAC (tiny) + safety filter (ORCA half-planes on local observations) |",
         "| ORCA (RVO2 defaults, perfect sensing) |",
         "| MADDPG | no trained policy shipped |",
         "| MATD3 | no trained policy shipped |",
         "| MAAC | no trained policy shipped |",
         "| Physical reference: straight line at full acceleration",
         "mean ± std over 2 seed(s)",
-        "**bilateral(12), 2 episodes, arena half-size 1.22 m, 60-step episodes**",
-        "**crossing(3), 2 episodes, arena half-size 1.00 m, 60-step episodes**",
+        "**bilateral(12), 2 episodes jittered by 0.05 m, arena half-size 1.22 m, 60-step "
+        "episodes**",
+        "**crossing(3), 2 episodes jittered by 0.05 m, arena half-size 1.00 m, 60-step episodes**",
         "| Original waypoints (polyline) |",
         "| Ours (minimal snap + safety zone) |",
         "0.40 m/s",
@@ -268,7 +274,10 @@ def test_reference_matches_the_world():
 @pytest.mark.parametrize(
     ("args", "match"),
     [
-        (["--methods", "masac,sac"], r"unknown method 'sac'; valid: \['masac', 'orca', "),
+        (
+            ["--methods", "masac,sac"],
+            r"unknown method 'sac'; valid: \['masac', 'masac_filtered', 'orca', ",
+        ),
         (["--scenes", "one_sided,corridor"], r"unknown scenario 'corridor'; valid: \['crossing'"),
         (["--fig6-scene", "random"], r"unknown scenario 'random'; valid: \['crossing'"),
         (["--backends", "bezier"], r"unknown back-end 'bezier'; valid: \['polyline'"),

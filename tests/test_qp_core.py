@@ -197,9 +197,10 @@ def test_fixed_row_violation_is_not_converged(team):
 
 
 def test_fallback_is_the_best_feasible_point_not_min_snap(team):
-    """Capped at 5 interior-point steps without the crossover, no problem is certified: each returns the best feasible
-    point its solver saw (robots 1 and 2), else the least violating one (robot 0), never the
-    pinned minimal snap, which overshoots its boxes and bounds many times over."""
+    """Capped at 5 interior-point steps without the crossover, no problem is certified: each
+    returns the best feasible point its solver saw (robots 1 and 2), else the least violating one
+    (robot 0), never the pinned minimal snap, which overshoots its boxes and bounds many times
+    over."""
     tr = qp.smooth(team, DT, solver="ipm", ipm_max_iter=5, polish_max_active=0)
     ms = qp.smooth(team, DT, method="min_snap")
     opt = qp.smooth(team, DT)

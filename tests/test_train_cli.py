@@ -404,7 +404,9 @@ def test_two_processes_refuse_seeds_they_cannot_split(tmp_path):
     runs = _processes(tmp_path / "odd", seeds=3, timeout=120)
     for code, output in runs:
         assert code != 0
-        assert "--seeds 3 (3 members) is not a multiple of the 2 devices of the 2 processes" in output
+        assert (
+            "--seeds 3 (3 members) is not a multiple of the 2 devices of the 2 processes" in output
+        )
     assert not (tmp_path / "odd" / "metrics.csv").exists()
 
 

@@ -267,14 +267,19 @@ def linear_program3(
     begin_line: jax.Array,
     radius: Any,
     result: jax.Array,
+    num_hard: int = 0,
 ) -> jax.Array:
-    """RVO2's ``linearProgram3`` (no obstacle lines): starting from ``result``, the velocity in
-    the disc that minimizes the largest signed distance into the half-planes ``begin_line..``."""
+    """RVO2's ``linearProgram3``: starting from ``result``, the velocity in the disc that
+    minimizes the largest signed distance into the half-planes ``begin_line..``.
+
+    The first ``num_hard`` lines (static) are kept as hard constraints, as RVO2 keeps its
+    ``numObstLines`` obstacle lines; the default 0 is RVO2 without obstacles."""
     radius = jnp.asarray(radius, jnp.float32)
     m = dirs.shape[0]
     if m == 0:
         return result
     idx = jnp.arange(m)
+    hard = idx < num_hard  # [M]
 
     def body(i, carry):
         result, distance = carry
@@ -287,6 +292,10 @@ def linear_program3(
         s = _det(dirs, pi[None] - points) / jnp.where(parallel, 1.0, determinant)
         ppoint = jnp.where(parallel[:, None], 0.5 * (pi[None] + points), pi[None] + s[:, None] * di)
         pdir = _normalize(dirs - di[None])
+        if num_hard:
+            pmask = jnp.where(hard, mask, pmask)
+            ppoint = jnp.where(hard[:, None], points, ppoint)
+            pdir = jnp.where(hard[:, None], dirs, pdir)
         opt = jnp.stack([-di[1], di[0]])
         failed, _, new = linear_program2(pdir, ppoint, pmask, radius, opt, direction_opt=True)
         result = jnp.where(active & ~failed, new, result)
