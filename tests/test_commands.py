@@ -23,6 +23,10 @@ LONG = {
     "make test": "the whole test suite (this file is part of it)",
     "make demo": "creates .venv and installs the project; its command is run below",
     "python -m experiments.report --readme": "rewrites the documents; --check is run below",
+    "python -m experiments.evaluate --runs runs/cpu3 --out docs/results/evaluate": (
+        "regenerates the committed results from a training run (about 15 min); the quick "
+        "evaluation is tested in test_experiments.py"
+    ),
 }
 """README commands not run as written here, and why."""
 
