@@ -143,7 +143,7 @@ def build_corridor_qp(
     if not np.all(box[:num_pos]):
         raise AssertionError("box rows must come first")
     sample = np.flatnonzero(rows.kind == RowKind.BOX)  # all box rows, in time order
-    pos_sample = np.flatnonzero(keep[sample])
+    pos_sample = np.flatnonzero(keep[sample]).astype(np.int32)
     # j0(d) = d^T X^T H X d = |F d|^2 with F from the eigen-decomposition (no cancellation).
     ev, eu = np.linalg.eigh(xm.T @ h @ xm)
     pos = ev > 1e-12 * max(ev.max(), 1e-300)
@@ -372,7 +372,7 @@ def _rows(st: Static, d: jax.Array, offset: jax.Array, team_poly: jax.Array | No
         return rows, jnp.zeros(b, bool), jnp.zeros(b, bool)
     sr = _separation(st, team_poly)
     flat = lambda a: a.reshape((b,) + a.shape[2:])
-    sel = jnp.asarray(qp.pos_sample)
+    sel = jnp.asarray(qp.pos_sample, jnp.int32)
     normal = flat(sr.normal)[:, sel]  # [B, J, L, 2]
     valid = flat(sr.valid)[:, sel]
     # n . p_abs >= offset_abs with p_abs = offset + part + unit w  =>  n . w >= ...
