@@ -16,7 +16,7 @@ demo: $(STAMP)
 	$(PY) -m experiments.plan --scenario crossing --out out/demo
 
 test: $(STAMP)
-	$(PY) -m pytest -q -x -n 2 --dist loadfile --durations=15
+	$(PY) -m pytest -q -x -n 2 --dist loadfile --durations=25
 
 test-fast: $(STAMP)
 	$(PY) -m pytest -q -x -n 2 --dist loadfile -m "not slow"

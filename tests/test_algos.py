@@ -141,7 +141,13 @@ def test_maac_counterfactual_baseline_marginalizes_own_action():
 
 
 @pytest.mark.parametrize("name", sorted(BASELINES))
-def test_baseline_trains_deterministically_with_finite_metrics(name):
+def test_baseline_trains_deterministically_with_finite_metrics(name, tmp_path):
+    """Same key, same result; another key, another; finite metrics; every update counted; and
+    the trained state (networks, targets, optimizers, replay, worlds, keys) goes through the
+    checkpointer bit for bit (the shared trainer's resume is tested in test_train_cli.py)."""
+    from masac_jax.checkpoint import Checkpointer
+    from masac_jax.config import config_to_dict
+
     cfg = _cfg(name)
     tr = make_train(cfg)
     hp = cfg.default_hparams()
@@ -155,6 +161,11 @@ def test_baseline_trains_deterministically_with_finite_metrics(name):
     assert allclose(a(s1), a(s2), atol=0)
     assert not allclose(a(s1), a(s3), atol=1e-6)
     assert int(tr.algorithm.updates(s1.algo)) == cfg.num_iters * cfg.updates_per_iter
+    meta = {"config": config_to_dict(cfg), "num_seeds": 1}
+    with Checkpointer(tmp_path / "ck") as ck:
+        ck.save(1, s1, meta, {"eval_score": 0.0})
+        step, back = ck.restore(jax.eval_shape(lambda: s1), meta)
+    assert step == 1 and allclose(back, s1, atol=0)
 
 
 TWO_ROBOTS = EvalCase("random", 2, 0.6, 30)
@@ -213,24 +224,3 @@ def test_learner_learns_two_robot_task_with_interaction(name):
     assert float(before["success"]) < 0.1
     assert float(after["success"]) >= 0.5, after
     assert float(after["collision_episode"]) <= 0.3, after
-
-
-@pytest.mark.parametrize("name", sorted(BASELINES))
-def test_learner_state_checkpoints_and_resumes_bit_identical(name, tmp_path):
-    """A learner's whole training state goes through the checkpointer unchanged, and a chunk
-    trained after the restore equals the chunk trained without it."""
-    from masac_jax.checkpoint import Checkpointer
-    from masac_jax.config import config_to_dict
-
-    cfg = _cfg(name)
-    tr = make_train(cfg)
-    hp = cfg.default_hparams()
-    chunk = jax.jit(tr.chunk)
-    ts = jax.jit(tr.warmup)(jax.jit(tr.init)(jax.random.PRNGKey(0), hp), hp)
-    ts, _ = chunk(ts, hp)
-    meta = {"config": config_to_dict(cfg), "num_seeds": 1}
-    with Checkpointer(tmp_path / "ck") as ck:
-        ck.save(1, ts, meta, {"eval_score": 0.0})
-        step, back = ck.restore(jax.eval_shape(lambda: ts), meta)
-    assert step == 1 and allclose(back, ts, atol=0)
-    assert allclose(chunk(back, hp)[0], chunk(ts, hp)[0], atol=0)

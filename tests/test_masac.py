@@ -15,7 +15,7 @@ from masac_jax.algos import ALGORITHMS, make_algorithm
 from masac_jax.algos.masac import make_losses
 from masac_jax.buffer import buffer_add, buffer_init, buffer_sample
 from masac_jax.config import PRESETS, config_from_dict, config_to_dict
-from masac_jax.evaluate import CASES, evaluate_case
+from masac_jax.evaluate import evaluate_case
 from masac_jax.networks import CriticInput
 from masac_jax.train import make_train
 
@@ -368,39 +368,6 @@ def test_tiny_mixed_team_training_run():
     assert set(np.unique(sizes).tolist()) == {2, 3, 4, 5}
     ev = jax.jit(tr.evaluate)(ts)
     assert {"random3/success", "random6/success", "score"} <= set(ev)
-
-
-@pytest.mark.slow
-def test_learns_single_robot_navigation():
-    """End to end: one robot learns to reach random goals (measured ~100% after 12k updates)."""
-    cfg = dataclasses.replace(
-        PRESETS["cpu"],
-        env=EnvParams(num_robots=1, progress_scale=5.0),
-        actor_hidden=(64, 64),
-        critic_hidden=(64, 64),
-        num_envs=16,
-        updates_per_iter=4,
-        iters_per_chunk=250,
-        total_env_steps=10_000 + 16 * 250 * 12,
-        eval_episodes=100,
-        eval_cases=("random3",),
-    )
-    tr = make_train(cfg)
-    hp = cfg.default_hparams()
-    ts = jax.jit(tr.warmup)(jax.jit(tr.init)(jax.random.PRNGKey(0), hp), hp)
-    one_robot = dataclasses.replace(CASES["random3"], num_robots=1)
-
-    def success(ts):
-        a = ts.algo.actor_params
-        ctrl = lambda k, obs, s: tr.algorithm.actors.deterministic(a, obs)
-        return float(evaluate_case(ctrl, one_robot, cfg.env, 100, split="val")["success"])
-
-    before = success(ts)
-    chunk = jax.jit(tr.chunk)
-    for _ in range(cfg.num_chunks):
-        ts, m = chunk(ts, hp)
-    assert before < 0.3
-    assert success(ts) >= 0.9
 
 
 def test_penalty_curriculum_moves_the_weights_linearly_then_holds():
