@@ -68,6 +68,22 @@ def make_critics(config: TrainConfig, heads: int) -> Critics:
     )
 
 
+def init_networks(actors: Actors, critics: Critics, key: jax.Array, obs_dim: int):
+    """``(actor_params, critic_params)`` of a learner, from one key."""
+    ka, kc = jax.random.split(key)
+    return actors.init(ka, obs_dim), critics.init(kc, obs_dim)
+
+
+def soft_explore(actors: Actors) -> Callable[[Any, jax.Array, jax.Array, jax.Array], jax.Array]:
+    """Behaviour actions of a stochastic actor: a sample of the current policy (no schedule)."""
+
+    def explore(state: Any, obs: jax.Array, key: jax.Array, env_steps) -> jax.Array:
+        del env_steps
+        return actors.sample(state.actor_params, obs, key)[0]
+
+    return explore
+
+
 def adam(grad_clip: float) -> optax.GradientTransformation:
     """Adam's direction (optionally after a global-norm clip); the traced step size is applied
     by ``sgd_step`` so that learning rates can be ``vmap``-ed."""

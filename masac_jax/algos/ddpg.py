@@ -22,6 +22,7 @@ from flax import struct
 from masac_jax.algos.common import (
     Algorithm,
     adam,
+    init_networks,
     make_actors,
     make_critics,
     masked_mean,
@@ -69,9 +70,7 @@ def _make(config: TrainConfig, name: str, twin: bool) -> Algorithm:
         return jnp.tanh(actors.apply(params, obs))
 
     def init(key: jax.Array, hp: HParams) -> DDPGState:
-        ka, kc = jax.random.split(key)
-        actor_params = actors.init(ka, obs_dim)
-        critic_params = critics.init(kc, obs_dim)
+        actor_params, critic_params = init_networks(actors, critics, key, obs_dim)
         return DDPGState(
             actor_params=actor_params,
             target_actor_params=actor_params,

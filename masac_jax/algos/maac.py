@@ -25,11 +25,13 @@ from flax import struct
 from masac_jax.algos.common import (
     Algorithm,
     adam,
+    init_networks,
     make_actors,
     make_critics,
     masked_mean,
     polyak,
     sgd_step,
+    soft_explore,
 )
 from masac_jax.buffer import Transition
 from masac_jax.config import HParams, TrainConfig
@@ -104,9 +106,7 @@ def make_maac(config: TrainConfig) -> Algorithm:
     obs_dim = config.obs_dim
 
     def init(key: jax.Array, hp: HParams) -> MAACState:
-        ka, kc = jax.random.split(key)
-        actor_params = actors.init(ka, obs_dim)
-        critic_params = critics.init(kc, obs_dim)
+        actor_params, critic_params = init_networks(actors, critics, key, obs_dim)
         return MAACState(
             actor_params=actor_params,
             target_actor_params=actor_params,
@@ -117,9 +117,7 @@ def make_maac(config: TrainConfig) -> Algorithm:
             updates=jnp.zeros((), jnp.int32),
         )
 
-    def explore(state: MAACState, obs: jax.Array, key: jax.Array, env_steps) -> jax.Array:
-        del env_steps
-        return actors.sample(state.actor_params, obs, key)[0]
+    explore = soft_explore(actors)
 
     def update(state: MAACState, batch: Transition, key: jax.Array, hp: HParams):
         kc, ka = jax.random.split(key)

@@ -24,12 +24,14 @@ from flax import struct
 from masac_jax.algos.common import (
     Algorithm,
     adam,
+    init_networks,
     make_actors,
     make_critics,
     masked_mean,
     per_slot_mean,
     polyak,
     sgd_step,
+    soft_explore,
 )
 from masac_jax.buffer import Transition
 from masac_jax.config import HParams, TrainConfig
@@ -106,9 +108,7 @@ def make_masac(config: TrainConfig) -> Algorithm:
     obs_dim = config.obs_dim
 
     def init(key: jax.Array, hp: HParams) -> MASACState:
-        ka, kc = jax.random.split(key)
-        actor_params = actors.init(ka, obs_dim)
-        critic_params = critics.init(kc, obs_dim)
+        actor_params, critic_params = init_networks(actors, critics, key, obs_dim)
         log_alpha = jnp.full((n,), jnp.log(hp.alpha_init), jnp.float32)
         return MASACState(
             actor_params=actor_params,
@@ -121,9 +121,7 @@ def make_masac(config: TrainConfig) -> Algorithm:
             updates=jnp.zeros((), jnp.int32),
         )
 
-    def explore(state: MASACState, obs: jax.Array, key: jax.Array, env_steps) -> jax.Array:
-        del env_steps
-        return actors.sample(state.actor_params, obs, key)[0]
+    explore = soft_explore(actors)
 
     def update(state: MASACState, batch: Transition, key: jax.Array, hp: HParams):
         kc, ka = jax.random.split(key)
