@@ -1,7 +1,7 @@
 """Section IV of the paper: Table III, Fig. 6, the larger fixed scenes (Fig. 7) and Table V.
 
     python -m experiments.evaluate                       # the shipped policy, full run (~2 min)
-    python -m experiments.evaluate --runs runs/NAME      # plus every seed of a training run
+    python -m experiments.evaluate --runs runs/NAME ...  # plus every seed of each training run
     python -m experiments.evaluate --policy-dir DIR      # a Policy.save() directory as MASAC
     python -m experiments.evaluate --quick               # a few episodes (smoke test)
     python -m experiments.evaluate --out docs/results/evaluate   # the committed results
@@ -14,14 +14,21 @@ Writes into ``--out`` (default ``out/eval``):
 - ``tables.md``: Table III on ``--episodes`` random scenes per team size of ``--team-sizes``
   (from the fixed evaluation key ``masac_jax.evaluate.EVAL_SEED``, disjoint from every training
   key) for every method of ``--methods`` (empty rows for the paper's learned baselines without a
-  front-end here), the spread over the seeds of ``--runs`` and the physical reference; the fixed
+  policy here), the spread over the seeds of each run of ``--runs`` and the physical reference;
+  the fixed
   scenes (Fig. 6 and ``--scenes``); a large team (``--large`` robots, MASAC in one batched call,
   with its wall time); Table V (the back-ends on the waypoints of ``--table5-frontend``'s rollouts
   of the Fig. 6 scene and of Table III's first team size);
 - ``fig6_SCENE.png``: the Fig. 6 scene for each method side by side, with a bar chart of the
   minimum pairwise distances;
 - ``fig7_generalization.png``: the larger scenes for each method, with bar charts of total
-  distance and average time.
+  distance and average time;
+- ``fig4_learning_curves.png`` (with ``--runs``): validation success against world-steps for each
+  run, mean and spread over its seeds (the paper's Fig. 4).
+
+A learned baseline (``maddpg``, ``matd3``, ``maac``) is its shipped policy
+(``load_pretrained(name)``) where there is one, else the validation-chosen seed and checkpoint of
+the run of ``--runs`` that learner trained, else an empty row.
 
 Every method runs in the same world with the same scenes and the same reward, through one rollout
 per method and case (``experiments.evaluation``). ORCA reads the full state (perfect sensing); the
@@ -62,9 +69,10 @@ QUICK = {"episodes": 8, "scene_steps": 60, "scene_episodes": 2, "large": 0, "lar
 """``--quick``: the settings of a small fast run (the test suite's)."""
 
 
-def _masac_frontend(policy_dir: Path | None, runs: Path | None) -> tuple[Any, str]:
+def _masac_frontend(policy_dir: Path | None, runs: tuple[Path, ...]) -> tuple[Any, str]:
     """The MASAC front-end and its label: ``--policy-dir``, else the shipped policy, else the
-    best seed of ``--runs``."""
+    best seed of the first MASAC run of ``--runs``."""
+    from experiments.evaluation import run_algorithm
     from masac_jax.frontends import load_frontend
     from masac_jax.policy import PRETRAINED_DIR
 
@@ -76,8 +84,9 @@ def _masac_frontend(policy_dir: Path | None, runs: Path | None) -> tuple[Any, st
         return load_frontend(policy_dir)
     if (PRETRAINED_DIR / "policy.json").exists():
         return load_frontend("pretrained")
-    if runs is not None:
-        return load_frontend(runs)
+    masac_runs = [r for r in runs if run_algorithm(r) == "masac"]
+    if masac_runs:
+        return load_frontend(masac_runs[0])
     raise FileNotFoundError(
         f"no shipped policy in {PRETRAINED_DIR} (policy.json); pass --policy-dir DIR (a "
         f"Policy.save directory) or --runs RUN_DIR, or leave masac out of --methods"
@@ -98,7 +107,7 @@ def _jsonable(x: Any) -> Any:
 
 def run(
     out: Path = Path("out/eval"),
-    runs: Path | None = None,
+    runs: tuple[Path, ...] = (),
     policy_dir: Path | None = None,
     episodes: int = 500,
     team_sizes: tuple[int, ...] = DEFAULT_TEAM_SIZES,
@@ -147,7 +156,8 @@ def run(
 
     from experiments.evaluation import check_run_dir
 
-    seeds = check_run_dir(Path(runs)) if runs is not None else 0  # fail fast, before any work
+    runs = tuple(Path(r) for r in runs)
+    seeds = {r: check_run_dir(r) for r in runs}  # fail fast, before any work
 
     import jax
 
@@ -175,7 +185,8 @@ def run(
     }
     fig6_case = next(iter(scene_cases.values()))
     table5 = [make_case(fig6_scene, base), table3[0]]
-    all_methods = evaluation.make_methods(methods, masac, base)
+    learned = evaluation.learned_frontends(methods, runs)
+    all_methods = evaluation.make_methods(methods, masac, base, learned)
     t5_method = next(m for m in all_methods if m.name == table5_frontend)
     if not t5_method.implemented:
         raise ValueError(f"--table5-frontend {table5_frontend!r} is not implemented yet")
@@ -209,7 +220,8 @@ def run(
             "table5": [c.name for c in table5],
         },
         "cases": cases,
-        "seeds": None,
+        "runs": [],
+        "learning_curves": [],
         "table5": {
             "frontend": t5_method.name,
             "label": t5_method.label,
@@ -222,9 +234,10 @@ def run(
         big = make_case("random", base, large, episodes=large_episodes)
         say(f"{large} robots: {large_episodes} scenes in one batched call")
         res["large"] = evaluation.large_team(next(m for m in all_methods if m.name == "masac"), big)
-    if runs is not None:
-        say(f"Table III: {seeds} seed(s) of {runs}")
-        res["seeds"] = evaluation.evaluate_seeds(Path(runs), seeds, table3)
+    for r in runs:
+        say(f"Table III: {seeds[r]} seed(s) of {r}")
+        res["runs"].append(evaluation.evaluate_seeds(r, seeds[r], table3))
+        res["learning_curves"].append(evaluation.learning_curve(r))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     say("figures")
@@ -232,6 +245,8 @@ def run(
     figures.fig6(res, rollouts, fig6_path)
     if res["sections"]["fig7"]:
         figures.fig7(res, rollouts, out / "fig7_generalization.png")
+    if res["learning_curves"]:
+        figures.fig4(res, out / "fig4_learning_curves.png")
     res["settings"]["runtime_s"] = time.perf_counter() - t_start
     res = _jsonable(res)
     (out / "tables.md").write_text(report.tables_markdown(res))
@@ -248,8 +263,11 @@ def _parser():
     ap.add_argument(
         "--runs",
         type=Path,
-        default=None,
-        help="a multi-seed training run directory: every seed gets evaluated",
+        nargs="+",
+        default=(),
+        help="multi-seed training run directories (any learners): every seed of each gets "
+        "evaluated at its validation-chosen checkpoint, and a learned baseline without a shipped "
+        "policy uses its run's validated seed",
     )
     ap.add_argument(
         "--policy-dir",
@@ -348,7 +366,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         ) from None
     return run(
         out=a.out,
-        runs=a.runs,
+        runs=tuple(a.runs),
         policy_dir=a.policy_dir,
         episodes=pick(a.episodes, "episodes", 500),
         team_sizes=team_sizes,

@@ -28,7 +28,10 @@ __all__ = [
     "check_run_dir",
     "evaluate_methods",
     "evaluate_seeds",
+    "learned_frontends",
+    "learning_curve",
     "make_methods",
+    "run_algorithm",
     "smooth_with_backends",
     "summarize",
 ]
@@ -69,19 +72,23 @@ class Episodes:
 
 
 def make_methods(
-    names: Sequence[str], masac: tuple[Any, str] | None, params: Any = None
+    names: Sequence[str],
+    masac: tuple[Any, str] | None,
+    params: Any = None,
+    learned: dict[str, tuple[Any, str]] | None = None,
 ) -> list[Method]:
     """Methods by name: ``masac`` is the given ``(front-end, label)``, ``masac_filtered`` its
     actions through ``masac_jax.safety.SafetyFilter`` (ORCA half-planes on each robot's own
-    observation); a name of
-    ``masac_jax.frontends.FRONTENDS`` is that front-end, built for the world ``params``; a name
-    of ``paper.NOT_IMPLEMENTED`` an empty row. Raises ``ValueError`` for any other name, listing
-    the valid ones."""
+    observation); a learned baseline of ``paper.NOT_IMPLEMENTED`` is its ``(front-end, label)``
+    in ``learned`` (a shipped policy or a run's validated seed), an empty row without one; a
+    other name of ``masac_jax.frontends.FRONTENDS`` is that front-end, built for the world
+    ``params``. Raises ``ValueError`` for any other name, listing the valid ones."""
     from masac_jax.frontends import FRONTENDS, load_frontend
 
+    learned = dict(learned or {})
     valid = (
         ("masac", "masac_filtered")
-        + tuple(n for n in FRONTENDS if n != "pretrained")
+        + tuple(n for n in FRONTENDS if n not in ("pretrained", *NOT_IMPLEMENTED))
         + NOT_IMPLEMENTED
     )
     out = []
@@ -95,14 +102,49 @@ def make_methods(
 
             label = f"{masac[1]} + safety filter (ORCA half-planes on local observations)"
             out.append(Method(name, label, SafetyFilter(masac[0], params)))
+        elif name in NOT_IMPLEMENTED:
+            if name in learned:
+                out.append(Method(name, learned[name][1], learned[name][0]))
+            else:
+                out.append(Method(name, METHOD_NAMES[name]))
         elif name in FRONTENDS and name != "pretrained":
             frontend, label = load_frontend(name, params)
             out.append(Method(name, label, frontend))
-        elif name in NOT_IMPLEMENTED:
-            out.append(Method(name, METHOD_NAMES[name]))
         else:
             raise ValueError(f"unknown method {name!r}; valid: {list(valid)}")
     return out
+
+
+def learned_frontends(names: Sequence[str], runs: Sequence[Path]) -> dict[str, tuple[Any, str]]:
+    """``{learner: (front-end, label)}`` for each learned baseline of ``names``: its shipped
+    policy (``load_pretrained(name)``) where there is one, else the validation-chosen seed and
+    checkpoint of the first run in ``runs`` trained by that learner; learners with neither are
+    left out (their rows stay empty)."""
+    from masac_jax.frontends import load_frontend, policy_label
+    from masac_jax.policy import PRETRAINED, load_policy
+
+    out: dict[str, tuple[Any, str]] = {}
+    by_algo = {run_algorithm(r): r for r in reversed(list(runs))}
+    for name in names:
+        if name not in NOT_IMPLEMENTED:
+            continue
+        if name in PRETRAINED:
+            out[name] = load_frontend(name)
+        elif name in by_algo:
+            from experiments.export_policy import select_on_validation
+
+            run = by_algo[name]
+            step, seed = select_on_validation(run)
+            pol = load_policy(run, seed, step)
+            out[name] = (pol, policy_label(pol, f"{run.name}, seed {seed}, chunk {step}"))
+    return out
+
+
+def run_algorithm(run_dir: Path) -> str:
+    """The learner of a training run directory (its ``config.json``)."""
+    return json.loads((Path(run_dir) / "config.json").read_text())["config"].get(
+        "algorithm", "masac"
+    )
 
 
 def _rollout_keys(episodes: int) -> jax.Array:
@@ -128,7 +170,10 @@ def run_episodes(method: Method, case: Case) -> Episodes:
     from masac_jax.frontends import as_controller
 
     starts, goals = scene_batch(case)
-    run = _episodes_fn(as_controller(method.frontend, case.params), case.params)
+    params = case.params
+    if getattr(method.frontend, "env_fields", None):  # a Policy: the world it observes
+        params = params.replace(**method.frontend.env_fields)
+    run = _episodes_fn(as_controller(method.frontend, params), params)
     r, m = jax.jit(run)(starts, goals, _rollout_keys(case.episodes))
     r, m = jax.tree.map(np.asarray, (r, m))
     return Episodes(starts, goals, r.pos, r.reached, r.min_distance, m)
@@ -257,15 +302,27 @@ def check_run_dir(run_dir: Path) -> int:
 
 
 def evaluate_seeds(run_dir: Path, seeds: int, cases: Sequence[Case]) -> dict[str, Any]:
-    """Every seed of a training run on each case, vmapped over seeds: per case, each seed's
-    summary and the spread (mean, std, min, max) over seeds."""
-    from masac_jax.frontends import as_controller
+    """Every seed of a training run on each case, vmapped over seeds, at the checkpoint chosen
+    on validation scenes (``export_policy.select_on_validation``: the best mean over seeds):
+    the run's learner, checkpoint and, per case, each seed's summary and the spread (mean, std,
+    min, max) over seeds."""
+    from experiments.export_policy import select_on_validation
+    from masac_jax.frontends import LEARNER_LABELS, as_controller
     from masac_jax.policy import load_policy
 
-    pols = [load_policy(run_dir, seed=s) for s in range(seeds)]
+    step, _ = select_on_validation(run_dir)
+    pols = [load_policy(run_dir, seed=s, step=step) for s in range(seeds)]
     p0 = pols[0]
     stacked = jax.tree.map(lambda *xs: np.stack(xs), *[p.actor_params for p in pols])
-    out: dict[str, Any] = {}
+    algo = run_algorithm(run_dir)
+    out: dict[str, Any] = {
+        "run_dir": str(run_dir),
+        "algorithm": algo,
+        "label": f"{LEARNER_LABELS.get(algo, algo)}, {Path(run_dir).name}",
+        "seeds": seeds,
+        "chunk": step,
+        "cases": {},
+    }
     for case in cases:
         starts, goals = scene_batch(case)
         keys = _rollout_keys(case.episodes)
@@ -291,23 +348,50 @@ def evaluate_seeds(run_dir: Path, seeds: int, cases: Sequence[Case]) -> dict[str
             for s in range(seeds)
         ]
         numeric = [k for k, v in per_seed[0].items() if isinstance(v, int | float)]
-        spread = {}
-        for k in numeric:
-            vals = np.array([row[k] for row in per_seed], np.float64)
-            spread[k] = {
-                "mean": float(vals.mean()),
-                "std": float(vals.std()),
-                "min": float(vals.min()),
-                "max": float(vals.max()),
-            }
-        out[case.name] = {
-            "run_dir": str(run_dir),
-            "seeds": seeds,
-            "chunk": p0.info.get("chunk"),
-            "per_seed": per_seed,
-            "spread": spread,
+        out["cases"][case.name] = {"per_seed": per_seed, "spread": _spread(per_seed, numeric)}
+    return out
+
+
+def _spread(rows: Sequence[dict[str, Any]], keys: Sequence[str]) -> dict[str, dict[str, float]]:
+    """Mean, std, min and max of each of ``keys`` over ``rows``."""
+    out = {}
+    for k in keys:
+        vals = np.array([row[k] for row in rows], np.float64)
+        out[k] = {
+            "mean": float(vals.mean()),
+            "std": float(vals.std()),
+            "min": float(vals.min()),
+            "max": float(vals.max()),
         }
     return out
+
+
+def learning_curve(run_dir: Path) -> dict[str, Any]:
+    """Validation success against world-steps for each seed of a training run (its
+    ``eval.csv``: the deterministic policy on the validation scenes of the run's ``eval_cases``,
+    drawn from ``VAL_SEED``), with the mean and std over seeds at each evaluation."""
+    import csv
+
+    with open(Path(run_dir) / "eval.csv") as f:
+        rows = list(csv.DictReader(f))
+    by_step: dict[float, dict[int, float]] = {}
+    for r in rows:
+        by_step.setdefault(float(r["env_steps"]), {})[int(r["seed"])] = float(r["success"])
+    steps = sorted(by_step)
+    seeds = sorted({s for v in by_step.values() for s in v})
+    table = np.array([[by_step[t].get(s, np.nan) for s in seeds] for t in steps], np.float64)
+    algo = run_algorithm(run_dir)
+    from masac_jax.frontends import LEARNER_LABELS
+
+    return {
+        "run_dir": str(run_dir),
+        "algorithm": algo,
+        "label": f"{LEARNER_LABELS.get(algo, algo)}, {Path(run_dir).name}",
+        "env_steps": steps,
+        "per_seed": table.tolist(),
+        "mean": np.nanmean(table, axis=1).tolist(),
+        "std": np.nanstd(table, axis=1).tolist(),
+    }
 
 
 def smooth_with_backends(

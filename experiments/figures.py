@@ -12,7 +12,7 @@ import numpy as np
 from experiments.paper import METHOD_NAMES, PAPER_FIG6_MIN_DISTANCE
 from masac_jax.plotting import draw_episode, episode_legend, method_color, new_figure
 
-__all__ = ["fig6", "fig7"]
+__all__ = ["fig4", "fig6", "fig7"]
 
 
 def _short(name: str) -> str:
@@ -126,4 +126,30 @@ def fig7(res: dict[str, Any], rollouts: dict, path: str | Path) -> None:
     fig.legend(handles=episode_legend(safe) + extra, loc="lower center", ncol=7, fontsize=8)
     fig.suptitle("Fig. 7 style: the methods on the larger scenes", fontsize=11)
     fig.tight_layout(rect=(0, 0.045, 1, 0.98))
+    fig.savefig(path, dpi=100)
+
+
+def fig4(res: dict[str, Any], path: str | Path) -> None:
+    """The learning curves of every run (the paper's Fig. 4 style): validation success against
+    world-steps, the mean over seeds and its spread (± one std, shaded), thin lines per seed."""
+    fig = new_figure((7.5, 4.5))
+    ax = fig.subplots()
+    for c in res["learning_curves"]:
+        x = np.asarray(c["env_steps"]) / 1000
+        mean, std = 100 * np.asarray(c["mean"]), 100 * np.asarray(c["std"])
+        color = method_color(c["algorithm"])
+        per_seed = 100 * np.asarray(c["per_seed"])
+        ax.plot(x, per_seed, color=color, lw=0.6, alpha=0.35)
+        ax.plot(x, mean, color=color, lw=2, label=f"{c['label']} ({per_seed.shape[1]} seeds)")
+        ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.2)
+    ax.set(
+        xlabel="world-steps per seed [thousands]",
+        ylabel="validation success [%]",
+        ylim=(0, 100),
+        title="Fig. 4 style: success on validation scenes during training (mean ± std over seeds)",
+    )
+    ax.title.set_fontsize(9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
     fig.savefig(path, dpi=100)

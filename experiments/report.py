@@ -151,12 +151,11 @@ def table3_md(res: dict[str, Any]) -> str:
     out = []
     for name in res["sections"]["table3"]:
         out += _method_table(res, name, TABLE3_COLUMNS, row)
-        seeds = (res.get("seeds") or {}).get(name)
-        if seeds is not None:
-            sp = seeds["spread"]
+        for run in res.get("runs") or []:
+            sp = run["cases"][name]["spread"]
             out.append(
-                f"| MASAC, {Path(seeds['run_dir']).name}: mean ± std over {seeds['seeds']} "
-                f"seed(s) | {_pm(sp['total_distance'])} | {_pm(sp['total_time'], '.2f')} | "
+                f"| {run['label']}: mean ± std over {run['seeds']} seed(s) | "
+                f"{_pm(sp['total_distance'])} | {_pm(sp['total_time'], '.2f')} | "
                 f"{_pm(sp['total_reward'], '.2f')} | {_pm(sp['collisions'], '.1f')} "
                 f"({_pm(sp['collision_episodes'], '.0f', 100)} %) | "
                 f"{_pm(sp['success'], '.1f', 100)} % | {_pm(sp['min_distance'])} |"
@@ -172,32 +171,55 @@ def table3_md(res: dict[str, Any]) -> str:
 
 
 def seeds_md(res: dict[str, Any]) -> str:
-    """Per seed of a training run, on each Table III case."""
+    """Per seed of each training run, on each Table III case."""
     out = []
-    for name, seeds in (res.get("seeds") or {}).items():
-        out += [
-            f"**{_caption(res['cases'][name])}: each seed of {seeds['run_dir']} (checkpoint "
-            f"chunk {seeds['chunk']})**",
-            "",
-            "| Seed | " + " | ".join(TABLE3_COLUMNS) + " |",
-            "|---:" * (len(TABLE3_COLUMNS) + 1) + "|",
-        ]
-        for s, m in enumerate(seeds["per_seed"]):
-            out.append(
-                f"| {s} | {m['total_distance']:.3f} | {m['total_time']:.2f} | "
-                f"{m['total_reward']:.2f} | {m['collisions']:.0f} "
-                f"({100 * m['collision_episodes']:.0f} %) | {100 * m['success']:.1f} % | "
-                f"{m['min_distance']:.3f} |"
-            )
-        sp = seeds["spread"]
-        out += [
-            f"| mean ± std | {_pm(sp['total_distance'])} | {_pm(sp['total_time'], '.2f')} | "
-            f"{_pm(sp['total_reward'], '.2f')} | {_pm(sp['collisions'], '.1f')} "
-            f"({_pm(sp['collision_episodes'], '.1f', 100)} %) | "
-            f"{_pm(sp['success'], '.1f', 100)} % | {_pm(sp['min_distance'])} |",
-            "",
-        ]
+    for run in res.get("runs") or []:
+        for name, entry in run["cases"].items():
+            out += [
+                f"**{_caption(res['cases'][name])}: each seed of {run['label']} "
+                f"({run['run_dir']}, checkpoint chunk {run['chunk']}, chosen on validation)**",
+                "",
+                "| Seed | " + " | ".join(TABLE3_COLUMNS) + " |",
+                "|---:" * (len(TABLE3_COLUMNS) + 1) + "|",
+            ]
+            for s, m in enumerate(entry["per_seed"]):
+                out.append(
+                    f"| {s} | {m['total_distance']:.3f} | {m['total_time']:.2f} | "
+                    f"{m['total_reward']:.2f} | {m['collisions']:.0f} "
+                    f"({100 * m['collision_episodes']:.0f} %) | {100 * m['success']:.1f} % | "
+                    f"{m['min_distance']:.3f} |"
+                )
+            sp = entry["spread"]
+            out += [
+                f"| mean ± std | {_pm(sp['total_distance'])} | {_pm(sp['total_time'], '.2f')} | "
+                f"{_pm(sp['total_reward'], '.2f')} | {_pm(sp['collisions'], '.1f')} "
+                f"({_pm(sp['collision_episodes'], '.1f', 100)} %) | "
+                f"{_pm(sp['success'], '.1f', 100)} % | {_pm(sp['min_distance'])} |",
+                "",
+            ]
     return "\n".join(out).rstrip() or "No training run was evaluated (`--runs`)."
+
+
+def curves_md(res: dict[str, Any]) -> str:
+    """The learning curves of each run: validation success (mean ± std over seeds) at a few
+    world-step counts (the figure ``fig4_learning_curves.png`` has every evaluation)."""
+    curves = res.get("learning_curves") or []
+    if not curves:
+        return "No training run was evaluated (`--runs`)."
+    marks = sorted({t for c in curves for t in c["env_steps"]})
+    marks = [marks[i] for i in sorted({round(j * (len(marks) - 1) / 4) for j in range(5)})]
+    lines = [
+        "| Run | " + " | ".join(f"{t / 1000:.0f}k steps" for t in marks) + " |",
+        "|---" + "|---:" * len(marks) + "|",
+    ]
+    for c in curves:
+        at = dict(zip(c["env_steps"], zip(c["mean"], c["std"], strict=True), strict=True))
+        cells = [
+            f"{100 * at[t][0]:.1f} ± {100 * at[t][1]:.1f} %" if t in at else "-" for t in marks
+        ]
+        seeds = len(c["per_seed"][0])
+        lines.append(f"| {c['label']} ({seeds} seeds) | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def scenes_md(res: dict[str, Any]) -> str:
@@ -331,6 +353,7 @@ def ablation_md(notebook: dict[str, Any]) -> str:
 TABLES: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
     "table3": ("evaluate", table3_md),
     "seeds": ("evaluate", seeds_md),
+    "curves": ("evaluate", curves_md),
     "scenes": ("evaluate", scenes_md),
     "large": ("evaluate", large_md),
     "table5": ("evaluate", table5_md),
@@ -387,6 +410,10 @@ def tables_markdown(res: dict[str, Any]) -> str:
         table3_md(res),
         "",
         seeds_md(res),
+        "",
+        "Learning curves (validation success; `fig4_learning_curves.png`):",
+        "",
+        curves_md(res),
         "",
         "The paper's Table III (its own world and reward; not comparable number for number):",
         "",

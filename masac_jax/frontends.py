@@ -25,18 +25,37 @@ import numpy as np
 
 from envs import EnvParams, EnvState
 
-__all__ = ["FRONTENDS", "as_controller", "load_frontend", "rollout_waypoints"]
+__all__ = [
+    "FRONTENDS",
+    "LEARNER_LABELS",
+    "as_controller",
+    "load_frontend",
+    "policy_label",
+    "rollout_waypoints",
+]
 
 Controller = Callable[[jax.Array, jax.Array, EnvState], jax.Array]
 
-FRONTENDS = ("pretrained", "scripted", "orca", "orca_tuned")
+FRONTENDS = ("pretrained", "maddpg", "matd3", "maac", "scripted", "orca", "orca_tuned")
 """Front-ends known by name (besides a ``Policy.save`` directory or a training run directory)."""
+
+LEARNER_LABELS = {"masac": "MASAC", "maddpg": "MADDPG", "matd3": "MATD3", "maac": "MAAC"}
+"""Display name of each learner (``masac_jax.config.ALGORITHM_NAMES``)."""
+
+
+def policy_label(policy: Any, where: str) -> str:
+    """``"MADDPG (where)"``: the learner that trained ``policy`` (its ``info``; MASAC when the
+    policy does not say) and where it came from."""
+    algo = (policy.info or {}).get("algorithm", "masac")
+    return f"{LEARNER_LABELS.get(algo, algo)} ({where})"
 
 
 def load_frontend(name: str | Path, params: EnvParams | None = None) -> tuple[Any, str]:
     """``(front-end, label)`` for a name of :data:`FRONTENDS` or a directory.
 
-    ``pretrained``: the shipped MASAC policy; ``scripted``: ``ScriptedPolicy``; ``orca`` and
+    ``pretrained``: the shipped MASAC policy; ``maddpg``, ``matd3``, ``maac``: that learner's
+    shipped policy (``load_pretrained(name)``; ``FileNotFoundError`` saying how to make one when
+    none is shipped); ``scripted``: ``ScriptedPolicy``; ``orca`` and
     ``orca_tuned``: ``ORCAController`` with RVO2's defaults or ``WORLD_TUNED``; a directory: a
     ``Policy.save`` directory (``policy.json``) or a training run directory (``config.json``; its
     best seed). ``params`` is the world the scripted and ORCA front-ends are built for (default:
@@ -48,6 +67,10 @@ def load_frontend(name: str | Path, params: EnvParams | None = None) -> tuple[An
         from masac_jax.policy import load_pretrained
 
         return load_pretrained(), "MASAC (shipped policy)"
+    if key in ("maddpg", "matd3", "maac"):
+        from masac_jax.policy import load_pretrained
+
+        return load_pretrained(key), f"{LEARNER_LABELS[key]} (shipped policy)"
     if key == "scripted":
         from masac_jax.baselines.scripted import ScriptedPolicy
 
@@ -62,12 +85,13 @@ def load_frontend(name: str | Path, params: EnvParams | None = None) -> tuple[An
     if (path / "policy.json").is_file():
         from masac_jax.policy import Policy
 
-        return Policy.load(path), f"MASAC ({path.name})"
+        pol = Policy.load(path)
+        return pol, policy_label(pol, path.name)
     if (path / "config.json").is_file():
         from masac_jax.policy import load_policy
 
         pol = load_policy(path)
-        return pol, f"MASAC ({path.name}, seed {pol.info['seed']})"
+        return pol, policy_label(pol, f"{path.name}, seed {pol.info['seed']}")
     raise ValueError(
         f"unknown front-end {key!r}: give one of {list(FRONTENDS)}, a Policy.save directory "
         "(with policy.json) or a training run directory (with config.json)"

@@ -17,21 +17,34 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import EnvParams, EnvState, obs_dim
+from masac_jax.config import ALGORITHM_NAMES
 from masac_jax.networks import Actors
 
 __all__ = [
     "DYNAMICS_FIELDS",
+    "LEARNERS",
     "OBS_FIELDS",
     "PRETRAINED",
     "PRETRAINED_DIR",
     "Policy",
     "load_policy",
     "load_pretrained",
+    "pretrained_dir",
 ]
 
 PRETRAINED_DIR = Path(__file__).parent / "pretrained"
-PRETRAINED = ("masac",)
-"""Learners with a shipped policy (``load_pretrained(name)``)."""
+LEARNERS = ALGORITHM_NAMES
+"""Learners a policy can be shipped for."""
+
+
+def pretrained_dir(name: str) -> Path:
+    """Where learner ``name``'s shipped policy lives: ``pretrained/`` for MASAC (the default
+    policy), ``pretrained/NAME/`` for the baselines."""
+    return PRETRAINED_DIR if name == "masac" else PRETRAINED_DIR / name
+
+
+PRETRAINED = tuple(n for n in LEARNERS if (pretrained_dir(n) / "policy.json").is_file())
+"""Learners with a shipped policy in this installation (``load_pretrained(name)``)."""
 OBS_FIELDS = (
     "obs_mode",
     "num_neighbors",
@@ -221,10 +234,20 @@ class Policy:
 
 
 def load_pretrained(name: str = "masac") -> Policy:
-    """The policy shipped with the package for learner ``name`` (see its ``eval.json``)."""
-    if name not in PRETRAINED:
-        raise ValueError(f"no shipped policy {name!r}; shipped: {list(PRETRAINED)}")
-    return Policy.load(PRETRAINED_DIR if name == "masac" else PRETRAINED_DIR / name)
+    """The policy shipped with the package for learner ``name`` (see its ``eval.json``).
+
+    Raises ``ValueError`` for a name outside ``LEARNERS`` and ``FileNotFoundError``, with the
+    commands that make one, for a learner without a shipped policy."""
+    if name not in LEARNERS:
+        raise ValueError(f"unknown learner {name!r}; valid: {list(LEARNERS)}")
+    directory = pretrained_dir(name)
+    if not (directory / "policy.json").is_file():
+        raise FileNotFoundError(
+            f"no shipped {name} policy in {directory} (shipped: {list(PRETRAINED)}); train and "
+            f"export one: `python -m experiments.train --algo {name} --seeds 3 --out runs/{name}` "
+            f"then `python -m experiments.export_policy runs/{name} --out {directory}`"
+        )
+    return Policy.load(directory)
 
 
 def load_policy(run_dir: str | Path, seed: int | None = None, step: int | None = None) -> Policy:

@@ -54,30 +54,45 @@ def _tiny_config():
     )
 
 
-@pytest.fixture(scope="module")
-def run_dir(tmp_path_factory) -> Path:
-    """A 2-seed training run directory with one checkpoint of freshly initialized state (the
-    layout experiments.train writes, without the training)."""
+def _tiny_run(out: Path, algorithm: str) -> Path:
+    """A 2-seed run directory of ``algorithm`` with one checkpoint of its initial state and an
+    ``eval.csv`` of two evaluations (the layout experiments.train writes, without the
+    training)."""
+    from masac_jax.algos import learner_config
     from masac_jax.checkpoint import Checkpointer
     from masac_jax.config import config_to_dict
     from masac_jax.train import make_train
 
-    config = _tiny_config()
+    config = learner_config(_tiny_config(), algorithm)
     trainer = make_train(config)
     seeds = 2
     keys = jnp.stack([jax.random.PRNGKey(s) for s in range(seeds)])
     hp = jax.tree.map(lambda v: jnp.full((seeds,), v), config.default_hparams())
     state = jax.jit(jax.vmap(trainer.init))(keys, hp)
-    out = tmp_path_factory.mktemp("runs") / "tiny-run"
     meta = {"config": config_to_dict(config), "num_seeds": seeds}
     with Checkpointer(out / "checkpoints") as ck:
         ck.save(1, state, meta, {"eval_score": 0.0})
     (out / "config.json").write_text(json.dumps(meta))
+    rows = ["chunk,seed,success,collision_episode,env_steps"]
+    rows += [f"{c},{s},{0.1 * (c + s)},0.0,{32 * (c + 1)}" for c in (0, 1) for s in (0, 1)]
+    (out / "eval.csv").write_text("\n".join(rows) + "\n")
     return out
 
 
 @pytest.fixture(scope="module")
-def quick(policy_dir, run_dir, tmp_path_factory):
+def run_dir(tmp_path_factory) -> Path:
+    """A tiny MASAC run (``_tiny_run``)."""
+    return _tiny_run(tmp_path_factory.mktemp("runs") / "tiny-run", "masac")
+
+
+@pytest.fixture(scope="module")
+def maddpg_run_dir(tmp_path_factory) -> Path:
+    """A tiny MADDPG run (``_tiny_run``): the learned-baseline rows' source."""
+    return _tiny_run(tmp_path_factory.mktemp("runs") / "tiny-maddpg", "maddpg")
+
+
+@pytest.fixture(scope="module")
+def quick(policy_dir, run_dir, maddpg_run_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("eval")
     res = ev.main(
         [
@@ -86,6 +101,7 @@ def quick(policy_dir, run_dir, tmp_path_factory):
             str(policy_dir),
             "--runs",
             str(run_dir),
+            str(maddpg_run_dir),
             "--out",
             str(out),
             "--methods",
@@ -110,16 +126,27 @@ def test_quick_run_writes_tables_json_and_figures(quick):
     out, res = quick
     from PIL import Image
 
-    for name in ("fig6_bilateral.png", "fig7_generalization.png"):
+    for name in ("fig6_bilateral.png", "fig7_generalization.png", "fig4_learning_curves.png"):
         with Image.open(out / name) as im:
             im.load()  # decodes the whole image
-            assert im.size[0] > 800 and im.size[1] > 300
+            assert im.size[0] > 700 and im.size[1] > 300
     data = json.loads((out / "results.json").read_text())
     assert data == res
-    assert set(data) == {"settings", "methods", "sections", "cases", "seeds", "table5"}
+    assert set(data) == {
+        "settings",
+        "methods",
+        "sections",
+        "cases",
+        "runs",
+        "learning_curves",
+        "table5",
+    }
     assert data["settings"]["backend_options"] == {"solver": "admm"}
     assert list(data["methods"]) == METHODS.split(",")
-    for m in ("maddpg", "matd3", "maac"):
+    # MADDPG's row is the validated seed of its run (or its shipped policy); the others are empty
+    assert data["methods"]["maddpg"]["implemented"]
+    assert data["methods"]["maddpg"]["label"].startswith("MADDPG (")
+    for m in ("matd3", "maac"):
         assert not data["methods"][m]["implemented"]
     sec = data["sections"]
     assert sec == {
@@ -134,6 +161,7 @@ def test_quick_run_writes_tables_json_and_figures(quick):
         "masac",
         "masac_filtered",
         "orca",
+        "maddpg",
     }
     for met in t3["methods"].values():
         assert 0.0 <= met["success"] <= 1.0
@@ -146,9 +174,15 @@ def test_quick_run_writes_tables_json_and_figures(quick):
     for name in ("bilateral-12-60", "bilateral-12-100"):
         assert data["cases"][name]["arena_half_size"] == pytest.approx(half)
     assert data["table5"]["cases"]["bilateral-12-100"]["arena_half_size"] == pytest.approx(half)
-    seeds = data["seeds"]["random-3-50"]
-    assert seeds["seeds"] == 2 and len(seeds["per_seed"]) == 2
+    masac_run, maddpg_run = data["runs"]
+    assert (masac_run["algorithm"], maddpg_run["algorithm"]) == ("masac", "maddpg")
+    assert masac_run["chunk"] == 1 and maddpg_run["label"] == "MADDPG, tiny-maddpg"
+    seeds = masac_run["cases"]["random-3-50"]
+    assert masac_run["seeds"] == 2 and len(seeds["per_seed"]) == 2
     assert set(seeds["spread"]["success"]) == {"mean", "std", "min", "max"}
+    curve = data["learning_curves"][1]
+    assert curve["env_steps"] == [32.0, 64.0] and curve["per_seed"] == [[0.0, 0.1], [0.1, 0.2]]
+    np.testing.assert_allclose(curve["mean"], [0.05, 0.15])
     t5 = data["table5"]["cases"]
     assert list(t5["random-3-50"]["backends"]) == BACKENDS.split(",")
     assert t5["random-3-50"]["backends"]["min_snap_corridor"]["trajectories"] == 3 * 8
@@ -160,8 +194,9 @@ def test_quick_run_writes_tables_json_and_figures(quick):
         "| MASAC (tiny) |",
         "| MASAC (tiny) + safety filter (ORCA half-planes on local observations) |",
         "| ORCA (RVO2 defaults, perfect sensing) |",
-        "| MADDPG | no trained policy shipped |",
         "| MATD3 | no trained policy shipped |",
+        "| MADDPG, tiny-maddpg: mean ± std over 2 seed(s) |",
+        "| MADDPG, tiny-maddpg (2 seeds) | 5.0 ± 5.0 % |",
         "| MAAC | no trained policy shipped |",
         "| Physical reference: straight line at full acceleration",
         "mean ± std over 2 seed(s)",

@@ -80,8 +80,25 @@ def test_obs_shape_checked_and_unknown_pretrained_name():
     pol = _policy("gaussian")
     with pytest.raises(ValueError, match=f"obs_dim={pol.obs_dim}"):
         pol.act(np.zeros((3, pol.obs_dim + 1)))
-    with pytest.raises(ValueError, match="no shipped policy 'qmix'"):
+    with pytest.raises(ValueError, match="unknown learner 'qmix'"):
         load_pretrained("qmix")
     shipped = load_pretrained()
     a = np.asarray(jax.jit(shipped.act)(np.zeros((3, shipped.obs_dim))))
     assert a.shape == (3, 2) and np.isfinite(a).all()
+
+
+def test_learners_without_a_shipped_policy_say_how_to_make_one(monkeypatch, tmp_path):
+    import masac_jax.policy as policy_mod
+    from masac_jax.frontends import load_frontend
+
+    monkeypatch.setattr(policy_mod, "PRETRAINED_DIR", tmp_path)
+    with pytest.raises(FileNotFoundError, match="experiments.train --algo matd3"):
+        load_pretrained("matd3")
+    with pytest.raises(FileNotFoundError, match="experiments.export_policy runs/maac"):
+        load_frontend("maac")
+    shipped = _policy("deterministic")
+    shipped.info = {"algorithm": "maddpg"}
+    shipped.save(tmp_path / "maddpg")
+    pol, label = load_frontend("maddpg")
+    assert label == "MADDPG (shipped policy)" and pol.kind == "deterministic"
+    assert load_frontend(tmp_path / "maddpg")[1] == "MADDPG (maddpg)"
