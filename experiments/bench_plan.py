@@ -16,7 +16,9 @@ world back-end against the paper's corridor QP on the same waypoints: scenes who
 trajectories come closer than ``safe_distance`` (sampled every 0.01 s), trajectories that need
 more than the action bound (0.01 s samples of ``acc + (damping/dt) vel``; slack 1e-3) or exceed
 the speed cap, the largest deviation when the world is driven with the plan's step actions, the
-solver status, and the snap cost against the paper's QP where no separation row binds.
+solver status, and the snap cost where no separation row binds, against the paper's QP (which
+the world's robots cannot always follow, so the world's rows cost snap) and against the same QP
+with the world's rows but no separation rows (what the separation rows alone cost).
 """
 
 from __future__ import annotations
@@ -160,6 +162,7 @@ def targets(n: int, half: float, steps: int, num: int, solver: str | None) -> No
     paper = HybridPlanner(
         policy, env=env, backend_options={"dynamics": False, "separation": False}, solver="admm"
     )
+    no_sep = HybridPlanner(policy, env=env, backend_options={"separation": False}, solver=solver)
     params = new.env_params(n)
     pool = 3 * num if n == 3 else num
     starts, goals = _scenes(n, pool, half, SEED + n)
@@ -210,15 +213,19 @@ def targets(n: int, half: float, steps: int, num: int, solver: str | None) -> No
     scene = st.per_scene()
     print(f"per scene: all safe {int(np.sum(scene.safe))} / {len(idx)}, all feasible "
           f"{int(np.sum(scene.feasible))}, any fallback {int(np.sum(scene.fallback))}")  # fmt: skip
-    j_new, j_paper = _snap(r_new.trajectory), _snap(r_paper.trajectory)
+    r_nosep = no_sep.plan(starts, goals)
+    j_new = _snap(r_new.trajectory)
     free = ~np.asarray(st.separation_active) & np.asarray(st.converged)
-    free &= np.asarray(r_paper.status.converged)
-    rel = j_new[free] / j_paper[free] - 1.0
-    if rel.size:
-        print(f"snap cost against the paper's QP where no separation row binds ({rel.size} traj.):"
-              f" median {100 * np.median(rel):+.1f} %, "
-              f"within 2 %: {100 * np.mean(rel <= 0.02):.0f} %"
-              f" (the world's action rows, not separation, make the difference)")  # fmt: skip
+    for name, r_ref, why in (
+        ("the paper's QP", r_paper, "the world's action rows, not separation, make the difference"),
+        ("the world rows without separation", r_nosep, "what the separation rows alone cost"),
+    ):
+        both = free & np.asarray(r_ref.status.converged)
+        rel = j_new[both] / _snap(r_ref.trajectory)[both] - 1.0
+        if rel.size:
+            print(f"snap cost against {name} where no separation row binds ({rel.size} traj.): "
+                  f"median {100 * np.median(rel):+.2f} %, max {100 * rel.max():+.2f} %, "
+                  f"within 2 %: {100 * np.mean(rel <= 0.02):.0f} % ({why})")  # fmt: skip
 
 
 def main() -> None:

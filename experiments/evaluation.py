@@ -394,6 +394,10 @@ def learning_curve(run_dir: Path) -> dict[str, Any]:
     }
 
 
+ACTION_SLACK = 1e-3
+"""Relative slack of Table V's action and speed checks (the QP's own tolerance)."""
+
+
 def smooth_with_backends(
     method: Method,
     cases: Sequence[Case],
@@ -403,7 +407,11 @@ def smooth_with_backends(
 ) -> dict[str, Any]:
     """Table V: each back-end on ``method``'s waypoints (its rollouts of each case, held at the
     goal once reached), smoothed by ``HybridPlanner.smooth``: per case and back-end, the means of
-    the metrics over robots and scenes, the separations and the solver's record."""
+    the metrics over robots and scenes, the separations, what the world's robots need to follow
+    the plans (``qp.action_profile`` every 0.01 s: the peak per-axis action ``|a + (damping/dt)
+    v| / max_accel`` and speed, and the shares of trajectories above the world's bounds) and the
+    solver's record."""
+    import qp
     from masac_jax.planner import HybridPlanner, hold_at_goal
 
     out: dict[str, Any] = {}
@@ -420,6 +428,13 @@ def smooth_with_backends(
             )
             res = planner.smooth(wp, ep.goals).to_numpy()
             row = {k: float(v.mean()) for k, v in res.backend.items()}
+            act, speed = map(np.asarray, qp.action_profile(res.trajectory, case.params, 0.01))
+            row.update(
+                peak_action=float(act.max()),
+                over_action=float(np.mean(act > 1 + ACTION_SLACK)),
+                peak_speed=float(speed.max()),
+                over_speed=float(np.mean(speed > case.params.max_speed * (1 + ACTION_SLACK))),
+            )
             row.update(
                 min_distance_smooth=float(res.min_distance_smooth.min()),
                 min_distance_waypoints=float(res.min_distance_waypoints.min()),

@@ -266,14 +266,20 @@ def table5_md(res: dict[str, Any]) -> str:
             f"**{t5['label']} waypoints of {_caption(case)} ({what})**",
             "",
             "| Method | cost_comfort | cost_smooth | cost_energy | L_distance (m) | "
-            "min distance (m) | QP converged | fallbacks | max violation |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+            "min distance (m) | peak action (traj. > 1) | peak speed (m/s) | QP converged | "
+            "fallbacks | max violation |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for b, r in case["backends"].items():
+            drive = (
+                f"{r['peak_action']:.2f} ({100 * r['over_action']:.1f} %) | {r['peak_speed']:.2f}"
+                if "peak_action" in r
+                else "- | -"
+            )
             out.append(
                 f"| {BACKEND_LABELS[b]} | {r['cost_comfort']:.2e} | {r['cost_smooth']:.2f} | "
                 f"{r['cost_energy']:.3g} | {r['path_length']:.3f} | "
-                f"{r['min_distance_smooth']:.3f} | {100 * r['converged']:.0f} % | "
+                f"{r['min_distance_smooth']:.3f} | {drive} | {100 * r['converged']:.0f} % | "
                 f"{r['fallbacks']}/{r['trajectories']} | {r['max_violation']:.3f} |"
             )
         first = next(iter(case["backends"].values()))
@@ -391,8 +397,12 @@ def _notes(res: dict[str, Any]) -> str:
         + ", ".join(f"{k}={v}" for k, v in s["world_tuned"].items())
         + ".\n\nTable V: metrics per robot trajectory, waypoints held at the goal once reached, "
         "sampled every r = 0.05 s (Table IV); min distance: smallest pairwise distance of the "
-        "smooth trajectories sampled every 0.01 s; fallbacks: QP results replaced by the "
-        "closed-form minimal snap; max violation: of the safety-zone and dynamic bounds, "
+        "smooth trajectories sampled every 0.01 s; peak action: the largest per-axis action "
+        "|a + (damping/dt) v| / max_accel the world's robots need to follow a plan (every "
+        "0.01 s; above 1 no robot of the world can follow it), with the share of trajectories "
+        "above 1; peak speed: the largest |v|; fallbacks: trajectories whose QP did not "
+        "converge (they keep the solver's best feasible point, else its least-violating one); "
+        "max violation: of the safety-zone and dynamic bounds, "
         "relative to the bound."
     )
 

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from policies import random_policy
 
+import qp
 from envs import EnvParams, scenarios
 from experiments import evaluate as ev
 from experiments import evaluation, report
@@ -231,6 +232,10 @@ def test_table5_smooths_the_rollouts_table_iii_measured(quick, policy_dir):
     row = res["table5"]["cases"][case.name]["backends"]["polyline"]
     assert row["cost_energy"] == pytest.approx(float(alone.backend["cost_energy"].mean()))
     assert row["min_distance_smooth"] == pytest.approx(float(alone.min_distance_smooth.min()))
+    act, speed = qp.action_profile(alone.trajectory, case.params, 0.01)
+    assert row["peak_action"] == pytest.approx(float(act.max()))
+    assert row["peak_speed"] == pytest.approx(float(speed.max()))
+    assert row["over_action"] == pytest.approx(float(np.mean(np.asarray(act) > 1 + 1e-3)))
 
 
 def test_cases_draw_scenes_in_their_own_arena():
