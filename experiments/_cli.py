@@ -7,6 +7,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 __all__ = [
+    "CORRIDORS",
     "add_solver",
     "command",
     "parser",
@@ -29,7 +30,9 @@ def parser(prog: str, doc: str) -> argparse.ArgumentParser:
 
 
 def add_solver(ap: argparse.ArgumentParser) -> None:
-    """``--solver admm|boxosqp``: the QP solver of the ``min_snap_corridor`` back-end."""
+    """``--solver admm|boxosqp|...`` (the QP solver of the ``min_snap_corridor`` back-end) and
+    ``--corridor world|paper`` (its rows: the world's dynamics and separation rows, or the
+    paper's plain safety-zone QP)."""
     import qp
 
     ap.add_argument(
@@ -38,11 +41,26 @@ def add_solver(ap: argparse.ArgumentParser) -> None:
         default=None,
         help="the QP solver of min_snap_corridor (default: qp.smooth's)",
     )
+    ap.add_argument(
+        "--corridor",
+        choices=tuple(CORRIDORS),
+        default="world",
+        help="rows of min_snap_corridor: 'world' (default: the world's dynamics and the "
+        "inter-robot separation rows) or 'paper' (the paper's plain safety-zone QP with its "
+        "|v| <= 1, |a| <= 1 bounds)",
+    )
+
+
+CORRIDORS = {"world": {}, "paper": {"dynamics": False, "separation": False}}
+"""The back-end options of each ``--corridor`` reading."""
 
 
 def solver_options(args: argparse.Namespace) -> dict[str, Any]:
-    """The back-end options ``--solver`` asks for (none when not given)."""
-    return {"solver": args.solver} if args.solver else {}
+    """The back-end options ``--solver`` and ``--corridor`` ask for (none when not given)."""
+    out = dict(CORRIDORS[getattr(args, "corridor", "world")])
+    if args.solver:
+        out["solver"] = args.solver
+    return out
 
 
 def split_names(value: str) -> list[str]:

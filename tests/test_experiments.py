@@ -277,10 +277,15 @@ def test_solver_flag_reaches_the_back_end(monkeypatch, tmp_path):
     with pytest.raises(Stop):
         plan.main(["--solver", "boxosqp", "--frontend", "scripted", "--out", str(tmp_path)])
     assert seen == [{"solver": "boxosqp"}]
+    with pytest.raises(Stop):
+        plan.main(["--corridor", "paper", "--frontend", "scripted", "--out", str(tmp_path)])
+    assert seen[-1] == {"dynamics": False, "separation": False}
     captured = {}
     monkeypatch.setattr(ev, "run", lambda **kw: captured.update(kw))
     ev.main(["--solver", "boxosqp", "--out", str(tmp_path)])
     assert captured["backend_options"] == {"solver": "boxosqp"}
+    ev.main(["--corridor", "paper", "--solver", "admm", "--out", str(tmp_path)])
+    assert captured["backend_options"] == {"dynamics": False, "separation": False, "solver": "admm"}
     with pytest.raises(SystemExit):
         ev.main(["--solver", "cvxpy"])
 
