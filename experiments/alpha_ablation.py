@@ -6,7 +6,7 @@
 #       extension: .py
 #       format_name: percent
 #       format_version: '1.3'
-#       jupytext_version: 1.19.7
+#       jupytext_version: 1.19.8
 #   kernelspec:
 #     display_name: Python 3 (ipykernel)
 #     language: python
@@ -36,7 +36,7 @@
 # outputs come from
 #
 #     python -m experiments.train --preset cpu --seeds 2 --alpha-inits 0.01 0.05 0.1 0.2 \
-#         --total-env-steps 150000 --eval-episodes 100 --out runs/alpha_ablation
+#         --total-env-steps 200000 --eval-episodes 100 --out runs/alpha_ablation
 #     jupyter execute --inplace experiments/alpha_ablation.ipynb
 #
 # With `MASAC_ABLATION_BUDGET=tiny` the notebook first trains a seconds-long run through the

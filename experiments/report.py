@@ -15,6 +15,7 @@ copied by hand.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import math
@@ -50,9 +51,13 @@ RESULTS = ROOT / "docs" / "results" / "evaluate" / "results.json"
 SOURCES = {
     "evaluate": RESULTS,
     "pretrained": ROOT / "masac_jax" / "pretrained" / "eval.json",
+    **{
+        f"pretrained_{name}": ROOT / "masac_jax" / "pretrained" / name / "eval.json"
+        for name in ("maddpg", "matd3", "maac")
+    },
     "ablation": ROOT / "experiments" / "alpha_ablation.ipynb",
 }
-"""The committed results files, by name."""
+"""The committed results files, by name (a learned baseline's is absent until one is shipped)."""
 DOCUMENTS = (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")))
 """The documents whose marked tables ``--readme`` rewrites."""
 _MARKER = re.compile(
@@ -313,12 +318,19 @@ def paper_table5_md(res: dict[str, Any] | None = None) -> str:
     return "\n".join(lines)
 
 
-def pretrained_md(ev: dict[str, Any]) -> str:
-    """The shipped policy's own evaluation (its ``eval.json``), one row per case."""
+def pretrained_md(ev: dict[str, Any] | None, learner: str = "masac") -> str:
+    """A shipped policy's own evaluation (its ``eval.json``), one row per case."""
+    if ev is None:
+        return (
+            f"No {learner} policy is shipped: `python -m experiments.train --algo {learner} "
+            f"--seeds 3 --out runs/{learner}` then `python -m experiments.export_policy "
+            f"runs/{learner} --out masac_jax/pretrained/{learner}`."
+        )
     src = ev["source"]
+    name = METHOD_NAMES.get(src.get("algorithm", learner), learner)
     lines = [
-        f"**The shipped policy: run {src['run_dir']}, seed {src['seed']}, checkpoint chunk "
-        f"{src['chunk']}; test scenes**",
+        f"**The shipped {name} policy: run {src['run_dir']}, seed {src['seed']}, checkpoint "
+        f"chunk {src['chunk']}; test scenes**",
         "",
         "| Scenes | Success | Episodes with a collision | Collision pair-steps | "
         "Avg total distance (m) | Avg total time (steps) | Min distance (m) |",
@@ -366,6 +378,10 @@ TABLES: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
     "paper_table3": ("evaluate", paper_table3_md),
     "paper_table5": ("evaluate", paper_table5_md),
     "pretrained": ("pretrained", pretrained_md),
+    **{
+        f"pretrained_{n}": (f"pretrained_{n}", functools.partial(pretrained_md, learner=n))
+        for n in ("maddpg", "matd3", "maac")
+    },
     "ablation": ("ablation", ablation_md),
 }
 """The tables a document can mark: the results file (``SOURCES``) and the renderer of each."""
@@ -452,8 +468,14 @@ def tables_markdown(res: dict[str, Any]) -> str:
     return "\n".join(parts) + "\n"
 
 
-def _load_sources(sources: dict[str, Path]) -> dict[str, dict[str, Any]]:
-    return {name: json.loads(path.read_text()) for name, path in sources.items()}
+def _load_sources(sources: dict[str, Path]) -> dict[str, dict[str, Any] | None]:
+    """Each source's contents; ``None`` for a shipped baseline's evaluation that is absent."""
+    return {
+        name: json.loads(path.read_text())
+        if path.exists() or not name.startswith("pretrained_")
+        else None
+        for name, path in sources.items()
+    }
 
 
 def render_document(text: str, data: dict[str, dict[str, Any]], where: str = "document") -> str:
