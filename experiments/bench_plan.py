@@ -154,8 +154,12 @@ def _snap(traj: qp.Trajectory) -> np.ndarray:
     return np.einsum("...ac,cd,...ad->...", x, cq.hessian, x)
 
 
-def targets(n: int, half: float, steps: int, num: int, solver: str | None) -> None:
-    """The issue's figures for ``num`` scenes of ``n`` robots (see the module doc)."""
+def targets(
+    n: int, half: float, steps: int, num: int, solver: str | None, figure: str | None = None
+) -> None:
+    """The figures of the module doc for ``num`` scenes of ``n`` robots; with ``figure``, a
+    picture (``masac_jax.plotting.plot_backends``) of the scene where the paper's QP comes
+    closest below ``safe_distance`` while ours keeps it: its waypoints, the paper's plan, ours."""
     policy = load_pretrained()
     env = {"arena_half_size": half, "episode_length": steps}
     new = HybridPlanner(policy, env=env, solver=solver)
@@ -213,6 +217,8 @@ def targets(n: int, half: float, steps: int, num: int, solver: str | None) -> No
     scene = st.per_scene()
     print(f"per scene: all safe {int(np.sum(scene.safe))} / {len(idx)}, all feasible "
           f"{int(np.sum(scene.feasible))}, any fallback {int(np.sum(scene.fallback))}")  # fmt: skip
+    if figure:
+        _separation_figure(front, idx, keep, r_paper, r_new, safe, figure)
     r_nosep = no_sep.plan(starts, goals)
     j_new = _snap(r_new.trajectory)
     free = ~np.asarray(st.separation_active) & np.asarray(st.converged)
@@ -228,6 +234,31 @@ def targets(n: int, half: float, steps: int, num: int, solver: str | None) -> No
                   f"within 2 %: {100 * np.mean(rel <= 0.02):.0f} % ({why})")  # fmt: skip
 
 
+def _separation_figure(front, idx, keep, r_paper, r_new, safe: float, path: str) -> None:
+    import jax
+
+    from masac_jax.plotting import plot_backends
+
+    paper_d = np.asarray(r_paper.min_distance_smooth)
+    lost = keep & (paper_d < safe) & (np.asarray(r_new.min_distance_smooth) >= safe)
+    if not lost.any():
+        print(f"no scene where the paper's QP loses {safe} m and ours keeps it: no figure")
+        return
+    b = int(np.flatnonzero(lost)[np.argmin(paper_d[lost])])
+    wp = jax.tree.map(lambda x: x[idx], front.to_numpy())
+    plot_backends(
+        {
+            "front-end waypoints (polyline)": wp,
+            "paper's corridor QP": r_paper,
+            "corridor QP with the world's and separation rows": r_new,
+        },
+        path,
+        scene=b,
+        safe_distance=safe,
+    )
+    print(f"wrote {path}: scene {b}, paper's QP {paper_d[b]:.3f} m")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="smoke run: batches 1 and 4, 4 scenes")
@@ -235,13 +266,26 @@ def main() -> None:
     ap.add_argument("--batches", type=int, nargs="*", default=None)
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--solver", default=None, help=f"one of {qp.SOLVERS} (default: the library's)")
+    ap.add_argument(
+        "--sizes", type=int, nargs="*", default=[3, 6, 12], help="--targets: team sizes (3, 6, 12)"
+    )
+    ap.add_argument(
+        "--figure",
+        default=None,
+        help="--targets: write a picture of a 3-robot scene where the paper's QP loses the "
+        "separation and ours keeps it to this path",
+    )
     args = ap.parse_args()
     t0 = time.perf_counter()
     if args.targets:
         num = 4 if args.quick else 64
-        targets(3, 1.0, 50, num, args.solver)
-        targets(6, 1.0, 100, num, args.solver)
-        targets(12, 1.5, 100, num, args.solver)
+        sizes = {3: (1.0, 50), 6: (1.0, 100), 12: (1.5, 100)}
+        bad = [n for n in args.sizes if n not in sizes]
+        if bad:
+            raise ValueError(f"--sizes must be of {list(sizes)}, got {bad}")
+        for n in args.sizes:
+            half, steps = sizes[n]
+            targets(n, half, steps, num, args.solver, args.figure if n == 3 else None)
     else:
         batches = args.batches or ([1, 4] if args.quick else [1, 64, 256])
         speed(batches, 1 if args.quick else args.reps, args.solver)

@@ -2,6 +2,8 @@
 
 - :func:`plot_plan`: waypoints dashed, smooth trajectories solid, starts and goals (Fig. 8 of the
   paper), optionally the safety-zone boxes;
+- :func:`plot_backends`: one scene smoothed by several back-ends side by side, each with its
+  continuous-time closest approach (:func:`closest_approach`) marked;
 - :func:`plot_profile`: one robot's position, velocity, acceleration and jerk over time, front-end
   against smooth (Fig. 9);
 - :func:`animate_plan`: the team moving along the smooth trajectories, with safety circles;
@@ -22,10 +24,12 @@ import numpy as np
 __all__ = [
     "METHOD_COLORS",
     "animate_plan",
+    "closest_approach",
     "draw_episode",
     "episode_legend",
     "method_color",
     "new_figure",
+    "plot_backends",
     "plot_plan",
     "plot_profile",
     "robot_colors",
@@ -92,27 +96,13 @@ def _arena(ax, h: float) -> None:
     ax.grid(alpha=0.3)
 
 
-def plot_plan(
-    result: Any,
-    path: str | Path | None = None,
-    *,
-    scene: int | None = None,
-    title: str | None = None,
-    boxes: tuple[float, float] | None = None,
-):
-    """Waypoints and smooth trajectories of every robot, with starts and goals (Fig. 8 style).
-
-    ``boxes``: ``(half_length, half_width)`` of the safety-zone boxes to draw around every second
-    waypoint. Returns the matplotlib ``Figure`` (saved to ``path`` if given).
-    """
+def _draw_plan(ax, r: Any, boxes: tuple[float, float] | None = None, legend: bool = True) -> None:
+    """One scene's waypoints (dashed), smooth trajectories (solid), starts and goals on ``ax``."""
     from matplotlib.patches import Rectangle
 
-    r = _scene(result, scene)
     wp = r.waypoints  # [N, T+1, 2]
     t = np.arange(0.0, (wp.shape[1] - 1) * r.dt + 1e-9, r.dt / 5)
     smooth = np.asarray(r.sample(t))
-    fig = new_figure((6.2, 7.0))
-    ax = fig.subplots()
     for i, c in enumerate(robot_colors(wp.shape[0])):
         ax.plot(wp[i, :, 0], wp[i, :, 1], "--", color=c, lw=1.0, alpha=0.8)
         ax.plot(smooth[i, :, 0], smooth[i, :, 1], "-", color=c, lw=2.0, label=f"robot {i}")
@@ -132,15 +122,87 @@ def plot_plan(
                         alpha=0.5,
                     )
                 )
-    ax.plot([], [], "k--", lw=1.0, label="front-end waypoints")
-    ax.plot([], [], "k-", lw=2.0, label="smooth trajectory")
-    ax.plot([], [], "ks", label="start")
-    ax.plot([], [], "k*", ms=12, label="goal")
+    if legend:
+        ax.plot([], [], "k--", lw=1.0, label="front-end waypoints")
+        ax.plot([], [], "k-", lw=2.0, label="smooth trajectory")
+        ax.plot([], [], "ks", label="start")
+        ax.plot([], [], "k*", ms=12, label="goal")
     _arena(ax, r.arena_half_size)
-    ax.set_title(title or f"{wp.shape[0]} robots, back-end {r.trajectory.method}")
+
+
+def plot_plan(
+    result: Any,
+    path: str | Path | None = None,
+    *,
+    scene: int | None = None,
+    title: str | None = None,
+    boxes: tuple[float, float] | None = None,
+):
+    """Waypoints and smooth trajectories of every robot, with starts and goals (Fig. 8 style).
+
+    ``boxes``: ``(half_length, half_width)`` of the safety-zone boxes to draw around every second
+    waypoint. Returns the matplotlib ``Figure`` (saved to ``path`` if given).
+    """
+    r = _scene(result, scene)
+    fig = new_figure((6.2, 7.0))
+    ax = fig.subplots()
+    _draw_plan(ax, r, boxes)
+    ax.set_title(title or f"{r.waypoints.shape[0]} robots, back-end {r.trajectory.method}")
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), fontsize=8, ncol=4)
     fig.tight_layout()
     _save(fig, path, 130)
+    return fig
+
+
+def closest_approach(result: Any, interval: float = 0.01) -> tuple[float, float, int, int]:
+    """``(distance, time, i, j)``: the smallest centre distance of one scene's smooth
+    trajectories, sampled every ``interval`` s, when it happens and between which robots."""
+    r = result
+    total = (r.waypoints.shape[1] - 1) * r.dt
+    t = np.arange(0.0, total + 1e-9, interval)
+    pos = np.asarray(r.sample(t))  # [N, T, 2]
+    n = pos.shape[0]
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)  # [N, N, T]
+    d[np.arange(n), np.arange(n)] = np.inf
+    i, j, k = np.unravel_index(np.argmin(d), d.shape)
+    return float(d[i, j, k]), float(t[k]), int(i), int(j)
+
+
+def plot_backends(
+    results: dict[str, Any],
+    path: str | Path | None = None,
+    *,
+    scene: int | None = None,
+    safe_distance: float | None = None,
+):
+    """The same scene smoothed by several back-ends, one panel each (``{title: PlanResult}``),
+    each with its closest approach in continuous time (every 0.01 s) marked: the two robots'
+    safety discs of diameter ``safe_distance`` at that instant (default: the plan's world's)
+    and the distance. Returns the ``Figure`` (saved to ``path`` if given)."""
+    from matplotlib.patches import Circle
+
+    fig = new_figure((5.2 * len(results), 6.0))
+    axes = np.atleast_1d(fig.subplots(1, len(results)))
+    for ax, (title, result) in zip(axes, results.items(), strict=True):
+        r = _scene(result, scene)
+        _draw_plan(ax, r, legend=ax is axes[0])
+        dist, t, i, j = closest_approach(r)
+        safe = safe_distance if safe_distance is not None else float(r.safe_distance)
+        at = np.asarray(r.sample(np.array([t])))[:, 0]
+        ok = dist >= safe - 1e-9
+        for k in (i, j):
+            ax.add_patch(
+                Circle(at[k], safe / 2, fill=False, lw=1.5, color="g" if ok else "r", ls="-")
+            )
+        ax.plot(*zip(at[i], at[j], strict=True), color="g" if ok else "r", lw=1.5)
+        ax.set_title(
+            f"{title}\nclosest approach {dist:.3f} m at t = {t:.2f} s "
+            f"({'keeps' if ok else 'breaks'} {safe:g} m)",
+            fontsize=9,
+        )
+    axes[0].legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), fontsize=8, ncol=4)
+    fig.tight_layout()
+    _save(fig, path, 110)
     return fig
 
 

@@ -266,3 +266,18 @@ def test_plots_of_one_scene_of_a_batch(batch, tmp_path):
         plotting.plot_plan(res, scene=4)
     with pytest.raises(ValueError, match=r"robot must be in \[0, 3\), got 3"):
         plotting.plot_profile(res, robot=3)
+
+
+def test_backends_figure_marks_the_continuous_closest_approach(batch, tmp_path):
+    from masac_jax import plotting
+
+    _, _, _, res = batch
+    one = jax.tree.map(lambda x: x[1], res.to_numpy())
+    dist, t, i, j = plotting.closest_approach(one)
+    assert dist == pytest.approx(float(res.min_distance_smooth[1]), abs=1e-3) and i != j
+    # a distance of the sampled trajectories at the reported instant, between those robots
+    at = np.asarray(one.sample(np.array([t])))[:, 0]
+    assert np.linalg.norm(at[i] - at[j]) == pytest.approx(dist, abs=1e-6)
+    fig = plotting.plot_backends({"a": res, "b": res}, tmp_path / "b.png", scene=1)
+    assert len(fig.axes) == 2 and f"closest approach {dist:.3f} m" in fig.axes[1].get_title()
+    assert (tmp_path / "b.png").read_bytes()[:4] == b"\x89PNG"
