@@ -308,10 +308,12 @@ def evaluate_seeds(run_dir: Path, seeds: int, cases: Sequence[Case]) -> dict[str
     min, max) over seeds."""
     from experiments.export_policy import select_on_validation
     from masac_jax.frontends import LEARNER_LABELS, as_controller
-    from masac_jax.policy import load_policy
+    from masac_jax.policy import load_policies
 
     step, _ = select_on_validation(run_dir)
-    pols = [load_policy(run_dir, seed=s, step=step) for s in range(seeds)]
+    pols = load_policies(run_dir, step)
+    if len(pols) != seeds:
+        raise ValueError(f"{run_dir}: {len(pols)} seeds in its checkpoints, expected {seeds}")
     p0 = pols[0]
     stacked = jax.tree.map(lambda *xs: np.stack(xs), *[p.actor_params for p in pols])
     algo = run_algorithm(run_dir)

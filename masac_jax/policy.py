@@ -27,6 +27,7 @@ __all__ = [
     "PRETRAINED",
     "PRETRAINED_DIR",
     "Policy",
+    "load_policies",
     "load_policy",
     "load_pretrained",
     "pretrained_dir",
@@ -255,6 +256,18 @@ def load_policy(run_dir: str | Path, seed: int | None = None, step: int | None =
 
     Restores the newest readable checkpoint (or ``step``) of ``run_dir/checkpoints``.
     """
+    run_dir = Path(run_dir)
+    if seed is None and (run_dir / "config.json").exists():
+        ev = run_dir / "eval.json"
+        seed = int(json.loads(ev.read_text())["best_seed"]) if ev.exists() else 0
+    return load_policies(run_dir, step, seeds=None if seed is None else (seed,))[0]
+
+
+def load_policies(
+    run_dir: str | Path, step: int | None = None, seeds: tuple[int, ...] | None = None
+) -> list[Policy]:
+    """The actors of ``seeds`` (default: every seed) of a training run directory, from one
+    restore of its newest readable checkpoint (or ``step``)."""
     from masac_jax.checkpoint import Checkpointer
     from masac_jax.config import config_from_dict
     from masac_jax.train import make_train
@@ -270,21 +283,29 @@ def load_policy(run_dir: str | Path, seed: int | None = None, step: int | None =
             f"{run_dir} has no checkpoints (looked in {run_dir / 'checkpoints'})"
         )
     config = config_from_dict(meta["config"])
-    seeds = int(meta["num_seeds"])
-    if seed is None:
-        ev = run_dir / "eval.json"
-        seed = int(json.loads(ev.read_text())["best_seed"]) if ev.exists() else 0
-    if not 0 <= seed < seeds:
-        raise ValueError(f"seed must be in [0, {seeds}), got {seed}")
+    num = int(meta["num_seeds"])
+    seeds = tuple(range(num)) if seeds is None else tuple(seeds)
+    for seed in seeds:
+        if not 0 <= seed < num:
+            ck.close()
+            raise ValueError(f"seed must be in [0, {num}), got {seed}")
     trainer = make_train(config)
-    keys = jnp.zeros((seeds, 2), jnp.uint32)
-    hp = jax.tree.map(lambda v: jnp.full((seeds,), v), config.default_hparams())
+    keys = jnp.zeros((num, 2), jnp.uint32)
+    hp = jax.tree.map(lambda v: jnp.full((num,), v), config.default_hparams())
     abstract = jax.eval_shape(jax.vmap(trainer.init), keys, hp)
     restored = ck.restore(abstract, meta, step)
     ck.close()
     if restored is None:
         raise FileNotFoundError(f"no readable checkpoint in {run_dir / 'checkpoints'}")
     s, state = restored
-    actor = jax.tree.map(lambda x: x[seed], trainer.algorithm.actor_params(state.algo))
-    info = {"run_dir": str(run_dir), "seed": seed, "chunk": s, "algorithm": config.algorithm}
-    return Policy.from_config(actor, config, trainer.algorithm.actors.kind, info)
+    actors = trainer.algorithm.actor_params(state.algo)
+    kind = trainer.algorithm.actors.kind
+    return [
+        Policy.from_config(
+            jax.tree.map(lambda x, seed=seed: x[seed], actors),
+            config,
+            kind,
+            {"run_dir": str(run_dir), "seed": seed, "chunk": s, "algorithm": config.algorithm},
+        )
+        for seed in seeds
+    ]

@@ -16,12 +16,13 @@ import sys
 import typing
 from pathlib import Path
 
+import chex
 import jax
 import numpy as np
 import pytest
 
 from experiments import train as train_cli
-from masac_jax.policy import load_policy
+from masac_jax.policy import load_policies, load_policy
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_ARGS = [
@@ -226,6 +227,19 @@ def test_missing_run_dir_and_bad_seed(straight_run, tmp_path):
         load_policy(tmp_path)
     with pytest.raises(ValueError, match=r"seed must be in \[0, 2\)"):
         load_policy(out, seed=5)
+
+
+def test_load_policies_is_every_seed_from_one_restore(straight_run):
+    out, _ = straight_run
+    both = load_policies(out)
+    assert [p.info["seed"] for p in both] == [0, 1]
+    for seed, pol in enumerate(both):
+        one = load_policy(out, seed=seed)
+        assert pol.info == one.info
+        chex.assert_trees_all_equal(pol.actor_params, one.actor_params)
+    assert not np.array_equal(
+        jax.tree.leaves(both[0].actor_params)[0], jax.tree.leaves(both[1].actor_params)[0]
+    )  # different seeds really differ
 
 
 def _flag_values(obj, prefix: str = ""):
