@@ -27,9 +27,10 @@ LONG = {
         "the back-end's targets on 3 x 64 scenes (about 20 min); its parts are tested in "
         "test_planner.py and test_qp_world.py"
     ),
-    "python -m experiments.evaluate --runs runs/cpu3 --out docs/results/evaluate": (
-        "regenerates the committed results from a training run (about 15 min); the quick "
-        "evaluation is tested in test_experiments.py"
+    "python -m experiments.evaluate --runs runs/cpu3 runs/maddpg3 runs/matd33 runs/maac3 "
+    "--out docs/results/evaluate": (
+        "regenerates the committed results from the four learners' training runs (about 25 "
+        "min); the quick evaluation is tested in test_experiments.py"
     ),
 }
 """README commands not run as written here, and why."""
