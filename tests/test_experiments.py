@@ -94,8 +94,19 @@ def maddpg_run_dir(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def quick(policy_dir, run_dir, maddpg_run_dir, tmp_path_factory):
+    """The quick evaluation as if no baseline policy were shipped: MADDPG's row comes from its
+    run, MATD3's and MAAC's stay empty."""
+    import masac_jax.policy
+
     out = tmp_path_factory.mktemp("eval")
-    res = ev.main(
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(masac_jax.policy, "PRETRAINED", ("masac",))
+        res = _quick_run(policy_dir, run_dir, maddpg_run_dir, out)
+    return out, res
+
+
+def _quick_run(policy_dir, run_dir, maddpg_run_dir, out):
+    return ev.main(
         [
             "--quick",
             "--policy-dir",
@@ -120,7 +131,6 @@ def quick(policy_dir, run_dir, maddpg_run_dir, tmp_path_factory):
             "--no-progress",
         ]
     )
-    return out, res
 
 
 def test_quick_run_writes_tables_json_and_figures(quick):
@@ -146,7 +156,7 @@ def test_quick_run_writes_tables_json_and_figures(quick):
     assert list(data["methods"]) == METHODS.split(",")
     # MADDPG's row is the validated seed of its run (or its shipped policy); the others are empty
     assert data["methods"]["maddpg"]["implemented"]
-    assert data["methods"]["maddpg"]["label"].startswith("MADDPG (")
+    assert data["methods"]["maddpg"]["label"] == "MADDPG (tiny-maddpg, seed 1, chunk 1)"
     for m in ("matd3", "maac"):
         assert not data["methods"][m]["implemented"]
     sec = data["sections"]
