@@ -33,6 +33,7 @@ import numpy as np
 
 import qp
 from envs import EnvParams, MultiRobotEnv, scenarios
+from experiments._cli import CORRIDORS
 from masac_jax.baselines.orca import world_config
 from masac_jax.evaluate import EVAL_SEED
 from masac_jax.planner import HybridPlanner
@@ -163,9 +164,7 @@ def targets(
     policy = load_pretrained()
     env = {"arena_half_size": half, "episode_length": steps}
     new = HybridPlanner(policy, env=env, solver=solver)
-    paper = HybridPlanner(
-        policy, env=env, backend_options={"dynamics": False, "separation": False}, solver="admm"
-    )
+    paper = HybridPlanner(policy, env=env, backend_options=CORRIDORS["paper"], solver="admm")
     no_sep = HybridPlanner(policy, env=env, backend_options={"separation": False}, solver=solver)
     params = new.env_params(n)
     pool = 3 * num if n == 3 else num

@@ -53,14 +53,14 @@ from experiments._cli import (
     validate_names,
 )
 from experiments.cases import FIXED_SCENES, make_case
-from experiments.paper import NOT_IMPLEMENTED
+from experiments.paper import LEARNED_BASELINES
 
 __all__ = ["DEFAULT_METHODS", "METHODS", "QUICK", "cli", "main", "run"]
 
-METHODS = ("masac", "masac_filtered", "orca", "orca_tuned", "scripted") + NOT_IMPLEMENTED
-"""Methods ``--methods`` accepts; the paper's learned baselines without a front-end give empty
-rows."""
-DEFAULT_METHODS = ("masac", "masac_filtered", "orca", "orca_tuned") + NOT_IMPLEMENTED
+METHODS = ("masac", "masac_filtered", "orca", "orca_tuned", "scripted") + LEARNED_BASELINES
+"""Methods ``--methods`` accepts; a learned baseline with neither a shipped policy nor a run of
+``--runs`` gives an empty row."""
+DEFAULT_METHODS = ("masac", "masac_filtered", "orca", "orca_tuned") + LEARNED_BASELINES
 DEFAULT_SCENES = ("one_sided", "bilateral")
 DEFAULT_TEAM_SIZES = (3, 6, 12, 24)
 """Table III's team sizes: random scenes in the 2 m arena for 3 and 6 robots, the 3 m arena for
@@ -291,7 +291,8 @@ def _parser():
         "--methods",
         default=",".join(DEFAULT_METHODS),
         help=f"comma-separated, of {list(METHODS)} (default: all but scripted; "
-        f"{', '.join(NOT_IMPLEMENTED)}: empty rows)",
+        f"{', '.join(LEARNED_BASELINES)}: their shipped policies, else their runs of --runs, "
+        "else empty rows)",
     )
     ap.add_argument(
         "--scenes",

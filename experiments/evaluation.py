@@ -19,7 +19,7 @@ import jax
 import numpy as np
 
 from experiments.cases import Case, env_overrides, scene_batch
-from experiments.paper import METHOD_NAMES, NOT_IMPLEMENTED
+from experiments.paper import LEARNED_BASELINES, METHOD_NAMES
 from experiments.reference import reference_summary
 
 __all__ = [
@@ -79,8 +79,8 @@ def make_methods(
 ) -> list[Method]:
     """Methods by name: ``masac`` is the given ``(front-end, label)``, ``masac_filtered`` its
     actions through ``masac_jax.safety.SafetyFilter`` (ORCA half-planes on each robot's own
-    observation); a learned baseline of ``paper.NOT_IMPLEMENTED`` is its ``(front-end, label)``
-    in ``learned`` (a shipped policy or a run's validated seed), an empty row without one; a
+    observation); a learned baseline of ``paper.LEARNED_BASELINES`` is its ``(front-end, label)``
+    in ``learned`` (a shipped policy or a run's validated seed), an empty row without one; any
     other name of ``masac_jax.frontends.FRONTENDS`` is that front-end, built for the world
     ``params``. Raises ``ValueError`` for any other name, listing the valid ones."""
     from masac_jax.frontends import FRONTENDS, load_frontend
@@ -88,8 +88,8 @@ def make_methods(
     learned = dict(learned or {})
     valid = (
         ("masac", "masac_filtered")
-        + tuple(n for n in FRONTENDS if n not in ("pretrained", *NOT_IMPLEMENTED))
-        + NOT_IMPLEMENTED
+        + tuple(n for n in FRONTENDS if n not in ("pretrained", *LEARNED_BASELINES))
+        + LEARNED_BASELINES
     )
     out = []
     for name in names:
@@ -102,7 +102,7 @@ def make_methods(
 
             label = f"{masac[1]} + safety filter (ORCA half-planes on local observations)"
             out.append(Method(name, label, SafetyFilter(masac[0], params)))
-        elif name in NOT_IMPLEMENTED:
+        elif name in LEARNED_BASELINES:
             if name in learned:
                 out.append(Method(name, learned[name][1], learned[name][0]))
             else:
@@ -120,19 +120,18 @@ def learned_frontends(names: Sequence[str], runs: Sequence[Path]) -> dict[str, t
     policy (``load_pretrained(name)``) where there is one, else the validation-chosen seed and
     checkpoint of the first run in ``runs`` trained by that learner; learners with neither are
     left out (their rows stay empty)."""
+    from experiments.export_policy import select_on_validation
     from masac_jax.frontends import load_frontend, policy_label
     from masac_jax.policy import PRETRAINED, load_policy
 
     out: dict[str, tuple[Any, str]] = {}
     by_algo = {run_algorithm(r): r for r in reversed(list(runs))}
     for name in names:
-        if name not in NOT_IMPLEMENTED:
+        if name not in LEARNED_BASELINES:
             continue
         if name in PRETRAINED:
             out[name] = load_frontend(name)
         elif name in by_algo:
-            from experiments.export_policy import select_on_validation
-
             run = by_algo[name]
             step, seed = select_on_validation(run)
             pol = load_policy(run, seed, step)
@@ -145,6 +144,16 @@ def run_algorithm(run_dir: Path) -> str:
     return json.loads((Path(run_dir) / "config.json").read_text())["config"].get(
         "algorithm", "masac"
     )
+
+
+def _run_info(run_dir: Path) -> dict[str, str]:
+    """The fields every per-run result starts with: directory, learner and row label."""
+    algo = run_algorithm(run_dir)
+    return {
+        "run_dir": str(run_dir),
+        "algorithm": algo,
+        "label": f"{METHOD_NAMES.get(algo, algo)}, {Path(run_dir).name}",
+    }
 
 
 def _rollout_keys(episodes: int) -> jax.Array:
@@ -307,7 +316,7 @@ def evaluate_seeds(run_dir: Path, seeds: int, cases: Sequence[Case]) -> dict[str
     the run's learner, checkpoint and, per case, each seed's summary and the spread (mean, std,
     min, max) over seeds."""
     from experiments.export_policy import select_on_validation
-    from masac_jax.frontends import LEARNER_LABELS, as_controller
+    from masac_jax.frontends import as_controller
     from masac_jax.policy import load_policies
 
     step, _ = select_on_validation(run_dir)
@@ -316,15 +325,7 @@ def evaluate_seeds(run_dir: Path, seeds: int, cases: Sequence[Case]) -> dict[str
         raise ValueError(f"{run_dir}: {len(pols)} seeds in its checkpoints, expected {seeds}")
     p0 = pols[0]
     stacked = jax.tree.map(lambda *xs: np.stack(xs), *[p.actor_params for p in pols])
-    algo = run_algorithm(run_dir)
-    out: dict[str, Any] = {
-        "run_dir": str(run_dir),
-        "algorithm": algo,
-        "label": f"{LEARNER_LABELS.get(algo, algo)}, {Path(run_dir).name}",
-        "seeds": seeds,
-        "chunk": step,
-        "cases": {},
-    }
+    out: dict[str, Any] = {**_run_info(run_dir), "seeds": seeds, "chunk": step, "cases": {}}
     for case in cases:
         starts, goals = scene_batch(case)
         keys = _rollout_keys(case.episodes)
@@ -382,13 +383,8 @@ def learning_curve(run_dir: Path) -> dict[str, Any]:
     steps = sorted(by_step)
     seeds = sorted({s for v in by_step.values() for s in v})
     table = np.array([[by_step[t].get(s, np.nan) for s in seeds] for t in steps], np.float64)
-    algo = run_algorithm(run_dir)
-    from masac_jax.frontends import LEARNER_LABELS
-
     return {
-        "run_dir": str(run_dir),
-        "algorithm": algo,
-        "label": f"{LEARNER_LABELS.get(algo, algo)}, {Path(run_dir).name}",
+        **_run_info(run_dir),
         "env_steps": steps,
         "per_seed": table.tolist(),
         "mean": np.nanmean(table, axis=1).tolist(),

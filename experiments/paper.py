@@ -10,7 +10,7 @@ from __future__ import annotations
 __all__ = [
     "BACKEND_LABELS",
     "METHOD_NAMES",
-    "NOT_IMPLEMENTED",
+    "LEARNED_BASELINES",
     "PAPER_FIG6_MIN_DISTANCE",
     "PAPER_TABLE_III",
     "PAPER_TABLE_III_COLUMNS",
@@ -30,8 +30,9 @@ METHOD_NAMES = {
 }
 """Short name of every method of the evaluation (bar-chart labels, the paper's rows)."""
 
-NOT_IMPLEMENTED = ("maddpg", "matd3", "maac")
-"""The paper's learned baselines without a front-end here yet: their rows stay empty."""
+LEARNED_BASELINES = ("maddpg", "matd3", "maac")
+"""The paper's learned baselines: a row is a shipped policy or a run's validated seed, empty
+without either."""
 
 PAPER_TABLE_III_COLUMNS = (
     "Avg total distance",

@@ -27,6 +27,7 @@ from typing import Any
 from experiments._cli import parser
 from experiments.paper import (
     BACKEND_LABELS,
+    LEARNED_BASELINES,
     METHOD_NAMES,
     PAPER_TABLE_III,
     PAPER_TABLE_III_COLUMNS,
@@ -48,13 +49,15 @@ __all__ = [
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "docs" / "results" / "evaluate" / "results.json"
 """The committed evaluation results most of the documents' tables come from."""
+_BASELINE_SOURCES = {
+    f"pretrained_{name}": ROOT / "masac_jax" / "pretrained" / name / "eval.json"
+    for name in LEARNED_BASELINES
+}
+"""A shipped baseline policy's evaluation, by source name; absent until that policy is shipped."""
 SOURCES = {
     "evaluate": RESULTS,
     "pretrained": ROOT / "masac_jax" / "pretrained" / "eval.json",
-    **{
-        f"pretrained_{name}": ROOT / "masac_jax" / "pretrained" / name / "eval.json"
-        for name in ("maddpg", "matd3", "maac")
-    },
+    **_BASELINE_SOURCES,
     "ablation": ROOT / "experiments" / "alpha_ablation.ipynb",
 }
 """The committed results files, by name (a learned baseline's is absent until one is shipped)."""
@@ -380,7 +383,7 @@ TABLES: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
     "pretrained": ("pretrained", pretrained_md),
     **{
         f"pretrained_{n}": (f"pretrained_{n}", functools.partial(pretrained_md, learner=n))
-        for n in ("maddpg", "matd3", "maac")
+        for n in LEARNED_BASELINES
     },
     "ablation": ("ablation", ablation_md),
 }
@@ -472,7 +475,7 @@ def _load_sources(sources: dict[str, Path]) -> dict[str, dict[str, Any] | None]:
     """Each source's contents; ``None`` for a shipped baseline's evaluation that is absent."""
     return {
         name: json.loads(path.read_text())
-        if path.exists() or not name.startswith("pretrained_")
+        if path.exists() or name not in _BASELINE_SOURCES
         else None
         for name, path in sources.items()
     }

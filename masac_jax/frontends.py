@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs import EnvParams, EnvState
+from masac_jax.config import ALGORITHM_NAMES
 
 __all__ = [
     "FRONTENDS",
@@ -36,7 +37,9 @@ __all__ = [
 
 Controller = Callable[[jax.Array, jax.Array, EnvState], jax.Array]
 
-FRONTENDS = ("pretrained", "maddpg", "matd3", "maac", "scripted", "orca", "orca_tuned")
+_SHIPPED = {"pretrained": "masac", **{n: n for n in ALGORITHM_NAMES if n != "masac"}}
+"""Front-end name -> the learner whose shipped policy it is (``load_pretrained``)."""
+FRONTENDS = (*_SHIPPED, "scripted", "orca", "orca_tuned")
 """Front-ends known by name (besides a ``Policy.save`` directory or a training run directory)."""
 
 LEARNER_LABELS = {"masac": "MASAC", "maddpg": "MADDPG", "matd3": "MATD3", "maac": "MAAC"}
@@ -63,14 +66,11 @@ def load_frontend(name: str | Path, params: EnvParams | None = None) -> tuple[An
     """
     params = EnvParams() if params is None else params
     key = str(name)
-    if key == "pretrained":
+    if key in _SHIPPED:
         from masac_jax.policy import load_pretrained
 
-        return load_pretrained(), "MASAC (shipped policy)"
-    if key in ("maddpg", "matd3", "maac"):
-        from masac_jax.policy import load_pretrained
-
-        return load_pretrained(key), f"{LEARNER_LABELS[key]} (shipped policy)"
+        learner = _SHIPPED[key]
+        return load_pretrained(learner), f"{LEARNER_LABELS[learner]} (shipped policy)"
     if key == "scripted":
         from masac_jax.baselines.scripted import ScriptedPolicy
 
