@@ -201,6 +201,63 @@ summary = {
     "final_collision_episodes": val_collisions[..., -1].tolist(),
     "final_alpha": alpha_curve[:, :, -1].mean(-1).tolist(),
 }
+
+# %% [markdown]
+# ## Test scenes, at the checkpoint chosen on validation
+#
+# The validation curves above pick the checkpoint (the kept one with the best mean validation
+# score over every member, `export_policy.select_on_validation`: one training budget for every
+# initial alpha); every member is then evaluated there on test scenes from `EVAL_SEED`, disjoint
+# from the validation scenes, with the evaluation's cases (random scenes, 3 robots in 50 steps
+# and 6 in 100, Table III's metrics). Mean and standard deviation over the seeds of each
+# initial alpha.
+
+# %%
+from envs import EnvParams  # noqa: E402
+from experiments.cases import make_case  # noqa: E402
+from experiments.evaluation import evaluate_seeds  # noqa: E402
+
+test_episodes = 8 if budget == "tiny" else 500
+cases = [make_case("random", EnvParams(), n, episodes=test_episodes) for n in (3, 6)]
+test = evaluate_seeds(run_dir, members, cases)
+chunk = test["chunk"]  # checkpoints count chunks from 1, eval.csv from 0
+chosen_steps = next(float(r["env_steps"]) for r in evals if int(r["chunk"]) == chunk - 1)
+test_lines = [
+    f"| alpha_init | test success, {' | '.join(f'{c.num_robots} robots' for c in cases)} | "
+    + " | ".join(f"collision episodes, {c.num_robots} robots" for c in cases)
+    + " |",
+    "|---:|" + "---:|" * (2 * len(cases)),
+]
+test_summary = {}
+for a, alpha0 in enumerate(alphas):
+    rows = {
+        c.name: [test["cases"][c.name]["per_seed"][a * seeds + s] for s in range(seeds)]
+        for c in cases
+    }
+    succ = {k: np.array([r["success"] for r in v]) for k, v in rows.items()}
+    coll = {k: np.array([r["collision_episodes"] for r in v]) for k, v in rows.items()}
+    test_lines.append(
+        f"| {alpha0} | "
+        + " | ".join(f"{succ[c.name].mean():.3f} ± {succ[c.name].std():.3f}" for c in cases)
+        + " | "
+        + " | ".join(f"{coll[c.name].mean():.3f} ± {coll[c.name].std():.3f}" for c in cases)
+        + " |"
+    )
+    test_summary[str(alpha0)] = {
+        k: {"success": succ[k].tolist(), "collision_episodes": coll[k].tolist()} for k in rows
+    }
+test_table = "\n".join(test_lines)
+print(
+    f"checkpoint {chunk} ({chosen_steps:,.0f} env steps per run), {test_episodes} test scenes "
+    "per case:\n" + test_table
+)
+summary.update(
+    test_checkpoint=chunk,
+    test_env_steps=chosen_steps,
+    test_episodes=test_episodes,
+    test=test_summary,
+)
+table = table + "\n\n" + test_table
 (out / "alpha_ablation.md").write_text(table + "\n")
 (out / "alpha_ablation.json").write_text(json.dumps(summary, indent=1) + "\n")
 print(f"wrote {out / 'alpha_ablation.png'}, alpha_ablation.md, alpha_ablation.json")

@@ -24,7 +24,9 @@ with the world's rows but no separation rows (what the separation rows alone cos
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import sys
 import time
 
 import jax
@@ -129,7 +131,7 @@ def _drive_deviation(traj: qp.Trajectory, params: EnvParams) -> np.ndarray:
     the action range, as the world does) and the plan at every step."""
     env = MultiRobotEnv()
     steps = int(params.episode_length)
-    actions = jnp.swapaxes(qp.step_actions(traj, params), -2, -3)  # [B, S, N, 2]
+    actions = jnp.swapaxes(qp.step_actions(traj, params)[..., :steps, :], -2, -3)  # [B, S, N, 2]
     plan = jnp.swapaxes(traj.evaluate(jnp.arange(1, steps + 1) * params.dt), -2, -3)
     start = traj.evaluate(jnp.zeros(1))[..., 0, :]  # [B, N, 2]
 
@@ -157,10 +159,11 @@ def _snap(traj: qp.Trajectory) -> np.ndarray:
 
 def targets(
     n: int, half: float, steps: int, num: int, solver: str | None, figure: str | None = None
-) -> None:
-    """The figures of the module doc for ``num`` scenes of ``n`` robots; with ``figure``, a
-    picture (``masac_jax.plotting.plot_backends``) of the scene where the paper's QP comes
-    closest below ``safe_distance`` while ours keeps it: its waypoints, the paper's plan, ours."""
+) -> dict:
+    """The figures of the module doc for ``num`` scenes of ``n`` robots, printed and returned
+    (the ``sizes`` entries of ``--out``); with ``figure``, a picture
+    (``masac_jax.plotting.plot_backends``) of the scene where the paper's QP comes closest below
+    ``safe_distance`` while ours keeps it: its waypoints, the paper's plan, ours."""
     policy = load_pretrained()
     env = {"arena_half_size": half, "episode_length": steps}
     new = HybridPlanner(policy, env=env, solver=solver)
@@ -185,52 +188,106 @@ def targets(
     if not np.allclose(r_new.waypoints, r_paper.waypoints):
         raise AssertionError("the two planners saw different waypoints")
     safe = float(params.safe_distance)
-    print(f"\n## {n} robots, arena {2 * half:g} m, {steps} steps: {len(idx)} scenes, "
-          f"{int(keep.sum())} whose waypoints keep {safe} m "
-          f"(planned in {t_new:.1f} s)")  # fmt: skip
-    print("| back-end | scenes broken (of those kept) | min distance (m) | traj. action > 1 |"
-          " peak action | traj. speed > max | drive deviation max (m) |")  # fmt: skip
-    print("|---|---:|---:|---:|---:|---:|---:|")
-    for name, r in (("paper corridor QP", r_paper), ("world rows (ours)", r_new)):
+    out = {
+        "robots": n, "arena": 2 * half, "steps": steps, "scenes": len(idx),
+        "kept": int(keep.sum()), "planned_s": round(t_new, 1), "backends": {},
+    }  # fmt: skip
+    for name, r in (("paper", r_paper), ("ours", r_new)):
         sep = np.asarray(r.min_distance_smooth)
         act, spd = _peak_action(r.trajectory, params)
-        dev = _drive_deviation(r.trajectory, params)
-        broken = (sep < safe) & keep
-        print(f"| {name} | {int(broken.sum())} / {int(keep.sum())} (all: {int((sep < safe).sum())})"
-              f" | {sep[keep].min() if keep.any() else float('nan'):.3f} | "
-              f"{100 * np.mean(act > 1 + SLACK):.1f} % | {act.max():.3f} | "
-              f"{100 * np.mean(spd > float(params.max_speed) * (1 + SLACK)):.1f} % | "
-              f"{dev.max():.2e} |")  # fmt: skip
+        out["backends"][name] = {
+            "broken": int(((sep < safe) & keep).sum()),
+            "broken_all": int((sep < safe).sum()),
+            "min_distance_kept": float(sep[keep].min()) if keep.any() else None,
+            "action_over": float(np.mean(act > 1 + SLACK)),
+            "peak_action": float(act.max()),
+            "speed_over": float(np.mean(spd > float(params.max_speed) * (1 + SLACK))),
+            "drive_deviation": float(_drive_deviation(r.trajectory, params).max()),
+        }
     st = r_new.status
-    reason = np.asarray(st.reason).ravel()
-    names = [r.name for r in qp.Reason]
-    counts = ", ".join(
-        f"{names[i]} {c}" for i, c in enumerate(np.bincount(reason, minlength=6)) if c
-    )
-    print(f"\nstatus per trajectory ({reason.size}): {counts}; feasible "
-          f"{100 * np.mean(np.asarray(st.feasible)):.1f} %, "
-          f"safe {100 * np.mean(np.asarray(st.safe)):.1f} %,"
-          f" relaxed {int(np.sum(st.relaxed))}, crowded {int(np.sum(st.crowded))}, separation row"
-          f" binding {int(np.sum(st.separation_active))}; IPM steps median "
-          f"{np.median(st.iterations):.0f} / max {int(np.max(st.iterations))}")  # fmt: skip
+    reason = np.bincount(np.asarray(st.reason).ravel(), minlength=len(qp.Reason))
+    scale = np.asarray(r_new.time_scale)
     scene = st.per_scene()
-    print(f"per scene: all safe {int(np.sum(scene.safe))} / {len(idx)}, all feasible "
-          f"{int(np.sum(scene.feasible))}, any fallback {int(np.sum(scene.fallback))}")  # fmt: skip
+    out["status"] = {
+        "trajectories": int(reason.sum()),
+        "reasons": {r.name: int(reason[r]) for r in qp.Reason if reason[r]},
+        "feasible": float(np.mean(np.asarray(st.feasible))),
+        "safe": float(np.mean(np.asarray(st.safe))),
+        "relaxed": int(np.sum(st.relaxed)),
+        "crowded": int(np.sum(st.crowded)),
+        "separation_binding": int(np.sum(st.separation_active)),
+        "ipm_median": float(np.median(st.iterations)),
+        "ipm_max": int(np.max(st.iterations)),
+        "scenes_safe": int(np.sum(scene.safe)),
+        "scenes_feasible": int(np.sum(scene.feasible)),
+        "scenes_fallback": int(np.sum(scene.fallback)),
+        "retimed": {f"{f:g}": int(np.sum(np.isclose(scale, f))) for f in np.unique(scale) if f > 1},
+    }
     if figure:
         _separation_figure(front, idx, keep, r_paper, r_new, safe, figure)
     r_nosep = no_sep.plan(starts, goals)
+    # the snap cost is compared on the front-end's timing only (a stretched plan is cheaper)
     j_new = _snap(r_new.trajectory)
-    free = ~np.asarray(st.separation_active) & np.asarray(st.converged)
-    for name, r_ref, why in (
-        ("the paper's QP", r_paper, "the world's action rows, not separation, make the difference"),
-        ("the world rows without separation", r_nosep, "what the separation rows alone cost"),
-    ):
-        both = free & np.asarray(r_ref.status.converged)
+    free = ~np.asarray(st.separation_active) & np.asarray(st.converged) & (scale == 1.0)[:, None]
+    out["snap"] = {}
+    for name, r_ref in (("paper", r_paper), ("no_separation", r_nosep)):
+        both = (
+            free
+            & np.asarray(r_ref.status.converged)
+            & (np.asarray(r_ref.time_scale) == 1.0)[:, None]
+        )
         rel = j_new[both] / _snap(r_ref.trajectory)[both] - 1.0
-        if rel.size:
-            print(f"snap cost against {name} where no separation row binds ({rel.size} traj.): "
-                  f"median {100 * np.median(rel):+.2f} %, max {100 * rel.max():+.2f} %, "
-                  f"within 2 %: {100 * np.mean(rel <= 0.02):.0f} % ({why})")  # fmt: skip
+        out["snap"][name] = {
+            "trajectories": int(rel.size),
+            "median": float(np.median(rel)) if rel.size else None,
+            "max": float(rel.max()) if rel.size else None,
+            "within_2pct": float(np.mean(rel <= 0.02)) if rel.size else None,
+        }
+    print(targets_md(out))
+    return out
+
+
+def targets_md(res: dict) -> str:
+    """One team size's targets (a ``targets`` result) as markdown."""
+    lines = [
+        f"## {res['robots']} robots, arena {res['arena']:g} m, {res['steps']} steps: "
+        f"{res['scenes']} scenes, {res['kept']} whose waypoints keep the safe distance "
+        f"(planned in {res['planned_s']} s)",
+        "",
+        "| back-end | scenes broken (of those kept) | min distance (m) | traj. action > 1 |"
+        " peak action | traj. speed > max | drive deviation max (m) |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for key, name in (("paper", "paper corridor QP"), ("ours", "world rows (ours)")):
+        b = res["backends"][key]
+        md = "nan" if b["min_distance_kept"] is None else f"{b['min_distance_kept']:.3f}"
+        lines.append(
+            f"| {name} | {b['broken']} / {res['kept']} (all: {b['broken_all']}) | {md} | "
+            f"{100 * b['action_over']:.1f} % | {b['peak_action']:.3f} | "
+            f"{100 * b['speed_over']:.1f} % | {b['drive_deviation']:.2e} |"
+        )
+    st = res["status"]
+    reasons = ", ".join(f"{k} {v}" for k, v in st["reasons"].items())
+    retimed = ", ".join(f"{v} by {k}" for k, v in st["retimed"].items()) or "none"
+    lines += [
+        "",
+        f"status per trajectory ({st['trajectories']}): {reasons}; feasible "
+        f"{100 * st['feasible']:.1f} %, safe {100 * st['safe']:.1f} %, relaxed {st['relaxed']}, "
+        f"crowded {st['crowded']}, separation row binding {st['separation_binding']}; IPM steps "
+        f"median {st['ipm_median']:.0f} / max {st['ipm_max']}",
+        f"per scene: all safe {st['scenes_safe']} / {res['scenes']}, all feasible "
+        f"{st['scenes_feasible']}, any fallback {st['scenes_fallback']}; stretched: {retimed}",
+    ]
+    for key, name in (("paper", "the paper's QP"), ("no_separation", "the world rows without "
+                                                          "separation")):  # fmt: skip
+        sn = res["snap"][key]
+        if sn["trajectories"]:
+            lines.append(
+                f"snap cost against {name} where no separation row binds "
+                f"({sn['trajectories']} traj.): median {100 * sn['median']:+.2f} %, max "
+                f"{100 * sn['max']:+.2f} %, within 2 %: {100 * sn['within_2pct']:.0f} %"
+            )
+    return "\n".join(lines)
 
 
 def _separation_figure(front, idx, keep, r_paper, r_new, safe: float, path: str) -> None:
@@ -258,6 +315,21 @@ def _separation_figure(front, idx, keep, r_paper, r_new, safe: float, path: str)
     print(f"wrote {path}: scene {b}, paper's QP {paper_d[b]:.3f} m")
 
 
+def _write_targets(path: str, results: list[dict], solver: str | None, seconds: float) -> None:
+    from pathlib import Path
+
+    doc = {
+        "command": " ".join(["python -m experiments.bench_plan", *sys.argv[1:]]),
+        "seed": SEED,
+        "solver": solver or qp.SolverOptions().solver,
+        "device": jax.devices()[0].device_kind,
+        "seconds": round(seconds),
+        "sizes": results,
+    }
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(doc, indent=1) + "\n")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="smoke run: batches 1 and 4, 4 scenes")
@@ -274,6 +346,12 @@ def main() -> None:
         help="--targets: write a picture of a 3-robot scene where the paper's QP loses the "
         "separation and ours keeps it to this path",
     )
+    ap.add_argument(
+        "--out",
+        default=None,
+        help="--targets: write the results as JSON here (docs/results/backend/targets.json is the "
+        "committed one, rendered into docs/backend.md by experiments.report)",
+    )
     args = ap.parse_args()
     t0 = time.perf_counter()
     if args.targets:
@@ -282,9 +360,14 @@ def main() -> None:
         bad = [n for n in args.sizes if n not in sizes]
         if bad:
             raise ValueError(f"--sizes must be of {list(sizes)}, got {bad}")
+        results = []
         for n in args.sizes:
             half, steps = sizes[n]
-            targets(n, half, steps, num, args.solver, args.figure if n == 3 else None)
+            results.append(
+                targets(n, half, steps, num, args.solver, args.figure if n == 3 else None)
+            )
+            if args.out:  # after every size, so a stopped run keeps what it measured
+                _write_targets(args.out, results, args.solver, time.perf_counter() - t0)
     else:
         batches = args.batches or ([1, 4] if args.quick else [1, 64, 256])
         speed(batches, 1 if args.quick else args.reps, args.solver)

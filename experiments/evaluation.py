@@ -407,8 +407,8 @@ def smooth_with_backends(
     goal once reached), smoothed by ``HybridPlanner.smooth``: per case and back-end, the means of
     the metrics over robots and scenes, the separations, what the world's robots need to follow
     the plans (``qp.action_profile`` every 0.01 s: the peak per-axis action ``|a + (damping/dt)
-    v| / max_accel`` and speed, and the shares of trajectories above the world's bounds) and the
-    solver's record."""
+    v| / max_accel`` and speed, and the shares of trajectories above the world's bounds), the
+    solver's record and the scenes the planner stretched to be drivable (``time_scale > 1``)."""
     import qp
     from masac_jax.planner import HybridPlanner, hold_at_goal
 
@@ -440,6 +440,8 @@ def smooth_with_backends(
                 fallbacks=int(res.status.fallback.sum()),
                 trajectories=int(res.status.fallback.size),
                 max_violation=float(res.status.max_violation.max()),
+                stretched=int(np.sum(res.time_scale > 1.0)),
+                scenes=int(res.time_scale.size),
             )
             rows[b] = row
         out[case.name] = {**case.describe(), "backends": rows}

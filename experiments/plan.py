@@ -81,6 +81,11 @@ def _summary(title: str, res: Any, elapsed: float, files: dict[str, Path]) -> st
         f"  min pairwise distance: waypoints {float(res.min_distance_waypoints):.3f} m, smooth "
         f"{float(res.min_distance_smooth):.3f} m (safe distance {res.safe_distance} m)"
     )
+    if float(res.time_scale) != 1.0:
+        lines.append(
+            f"  stretched x{float(res.time_scale):g} to be drivable: the plan lasts "
+            f"{float(res.duration):.2f} s"
+        )
     lines += [f"  wrote {k:<12} {v}" for k, v in files.items()]
     return "\n".join(lines)
 

@@ -59,6 +59,7 @@ SOURCES = {
     "pretrained": ROOT / "masac_jax" / "pretrained" / "eval.json",
     **_BASELINE_SOURCES,
     "ablation": ROOT / "experiments" / "alpha_ablation.ipynb",
+    "backend": ROOT / "docs" / "results" / "backend" / "targets.json",
 }
 """The committed results files, by name (a learned baseline's is absent until one is shipped)."""
 DOCUMENTS = (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")))
@@ -275,8 +276,8 @@ def table5_md(res: dict[str, Any]) -> str:
             "",
             "| Method | cost_comfort | cost_smooth | cost_energy | L_distance (m) | "
             "min distance (m) | peak action (traj. > 1) | peak speed (m/s) | QP converged | "
-            "fallbacks | max violation |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+            "fallbacks | max violation | scenes stretched |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
         ]
         for b, r in case["backends"].items():
             drive = (
@@ -288,7 +289,8 @@ def table5_md(res: dict[str, Any]) -> str:
                 f"| {BACKEND_LABELS[b]} | {r['cost_comfort']:.2e} | {r['cost_smooth']:.2f} | "
                 f"{r['cost_energy']:.3g} | {r['path_length']:.3f} | "
                 f"{r['min_distance_smooth']:.3f} | {drive} | {100 * r['converged']:.0f} % | "
-                f"{r['fallbacks']}/{r['trajectories']} | {r['max_violation']:.3f} |"
+                f"{r['fallbacks']}/{r['trajectories']} | {r['max_violation']:.3f} | "
+                + (f"{r['stretched']}/{r['scenes']} |" if "stretched" in r else "- |")
             )
         first = next(iter(case["backends"].values()))
         out += [
@@ -357,17 +359,75 @@ def pretrained_md(ev: dict[str, Any] | None, learner: str = "masac") -> str:
 
 
 def ablation_md(notebook: dict[str, Any]) -> str:
-    """The table the executed alpha-init ablation notebook printed (its committed output)."""
+    """The tables the executed alpha-init ablation notebook printed (its committed output), each
+    after the line the notebook printed above it, if any."""
+    tables = []
     for cell in notebook["cells"]:
         for out in cell.get("outputs", []):
             lines = "".join(out.get("text", "")).splitlines()
-            heads = [i for i, line in enumerate(lines) if line.startswith("| alpha_init")]
-            if heads:
-                rows = itertools.takewhile(lambda x: x.startswith("|"), lines[heads[0] :])
-                return "\n".join(rows)
+            for i, line in enumerate(lines):
+                if line.startswith("| alpha_init"):
+                    rows = list(itertools.takewhile(lambda x: x.startswith("|"), lines[i:]))
+                    caption = lines[i - 1] if i and not lines[i - 1].startswith("|") else ""
+                    tables.append(f"{caption}\n\n" * bool(caption) + "\n".join(rows))
+    if tables:
+        return "\n\n".join(tables)
     return (
         "The committed notebook holds no executed output: run the ablation and execute it "
         "(the commands above) to fill this table."
+    )
+
+
+def backend_targets_md(res: dict[str, Any]) -> str:
+    """The back-end's separation and drivability targets (``bench_plan --targets --out``)."""
+    lines = [
+        "| robots, arena, steps | back-end | scenes broken (of those whose waypoints keep the "
+        "safe distance) | min distance there (m) | trajectories needing action > 1 | peak action "
+        "| speed > max | driven world off the plan (m) |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for size in res["sizes"]:
+        where = f"{size['robots']}, {size['arena']:g} m, {size['steps']}"
+        for key, name in (("paper", "paper's QP"), ("ours", "world rows (ours)")):
+            b = size["backends"][key]
+            md = "–" if b["min_distance_kept"] is None else f"{b['min_distance_kept']:.3f}"
+            broken = f"{b['broken']} / {size['kept']}"
+            lines.append(
+                f"| {where} | {name} | {f'**{broken}**' if key == 'ours' else broken} | {md} | "
+                f"{100 * b['action_over']:.1f} % | {b['peak_action']:.3f} | "
+                f"{100 * b['speed_over']:.1f} % | {b['drive_deviation']:.4f} |"
+            )
+    return "\n".join(lines)
+
+
+def backend_status_md(res: dict[str, Any]) -> str:
+    """The default back-end's status and snap cost on the targets' scenes."""
+    lines = [
+        "| robots | trajectories | converged / max. iterations / infeasible (reason) | feasible "
+        "| scenes stretched (factor: count) | scenes with a fallback | snap vs. no separation "
+        "rows: median, max, within 2 % | snap vs. paper's QP: median, within 2 % |",
+        "|---:|---:|---|---:|---|---:|---|---|",
+    ]
+    for size in res["sizes"]:
+        st, sn = size["status"], size["snap"]
+        r = st["reasons"]
+        reasons = f"{r.get('CONVERGED', 0)} / {r.get('MAX_ITER', 0)} / {r.get('INFEASIBLE', 0)}"
+        stretched = ", ".join(f"{k}: {v}" for k, v in st["retimed"].items()) or "none"
+
+        def snap(d: dict[str, Any], full: bool) -> str:
+            if not d["trajectories"]:
+                return "–"
+            mid = f", {100 * d['max']:+.2f} %" if full else ""
+            return f"{100 * d['median']:+.2f} %{mid}, {100 * d['within_2pct']:.0f} %"
+
+        lines.append(
+            f"| {size['robots']} | {st['trajectories']} | {reasons} | {100 * st['feasible']:.1f} %"
+            f" | {stretched} | {st['scenes_fallback']} | {snap(sn['no_separation'], True)} | "
+            f"{snap(sn['paper'], False)} |"
+        )
+    return "\n".join(lines) + (
+        f"\n\n`{res['command']}`: {res['seconds']} s on {res['device']}, solver "
+        f"`{res['solver']}`, scenes from root key {res['seed']}."
     )
 
 
@@ -386,6 +446,8 @@ TABLES: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
         for n in LEARNED_BASELINES
     },
     "ablation": ("ablation", ablation_md),
+    "backend_targets": ("backend", backend_targets_md),
+    "backend_status": ("backend", backend_status_md),
 }
 """The tables a document can mark: the results file (``SOURCES``) and the renderer of each."""
 

@@ -6,6 +6,14 @@ and reports the front-end metrics (Table III), each robot's arrival, the back-en
 (Table V), the solver status and the minimum pairwise distance of the smooth trajectories.
 ``HybridPlanner.smooth(waypoints)`` runs the back-end alone on waypoints a user already has.
 Scenes are batched and everything after input validation is one jitted program per input shape.
+
+A scene whose plan is not ``feasible`` on the front-end's timing (with the world's dynamics rows:
+no drivable trajectory keeps every box, typically waypoints driven at the world's top speed) is
+planned again with every segment of its team stretched by the first factor of ``retime`` that
+makes it feasible (``PlanResult.time_scale``): the plan passes the same boxes, a little slower.
+The whole team is stretched alike, so the separation rows still pair the robots' positions at
+the same times. ``retime=()`` keeps the front-end's timing always (then such a scene keeps its
+least-violating point, flagged).
 """
 
 from __future__ import annotations
@@ -30,10 +38,12 @@ from qp.metrics import DEFAULT_INTERVAL as METRIC_INTERVAL
 from qp.metrics import sample_times
 
 DENSE_INTERVAL = 0.01  # seconds between samples of the smooth-trajectory separation check
+RETIME = (1.1, 1.25, 1.5)
+"""Default stretch factors tried, in order, on a scene whose plan is not feasible."""
 PLAN_FORMAT = "masac_jax.PlanResult/1"
 """The ``format`` entry of a file written by ``PlanResult.save``."""
 
-__all__ = ["PLAN_FORMAT", "HybridPlanner", "PlanResult", "hold_at_goal"]
+__all__ = ["PLAN_FORMAT", "RETIME", "HybridPlanner", "PlanResult", "hold_at_goal"]
 
 
 @struct.dataclass
@@ -62,6 +72,10 @@ class PlanResult:
     """``[B]`` smallest pairwise distance of the waypoints."""
     min_distance_smooth: jax.Array
     """``[B]`` smallest pairwise distance of the smooth trajectories, sampled every 0.01 s."""
+    time_scale: jax.Array
+    """``[B]`` the plan's time per front-end step, in units of ``dt``: 1 on the front-end's
+    timing, a factor of ``HybridPlanner.retime`` where the scene was stretched to be drivable
+    (waypoint ``k`` is then near time ``k dt time_scale``)."""
     dt: float = struct.field(pytree_node=False, default=0.1)
     """Seconds between waypoints."""
     arena_half_size: float = struct.field(pytree_node=False, default=1.0)
@@ -70,6 +84,11 @@ class PlanResult:
     """Centre distance below which two robots collide (m)."""
     goal_radius: float = struct.field(pytree_node=False, default=0.1)
     """Distance to the goal below which a robot has arrived (m)."""
+
+    @property
+    def duration(self) -> np.ndarray:
+        """``[B]`` seconds each scene's plan lasts (``dt * T * time_scale``)."""
+        return np.max(np.sum(np.asarray(self.trajectory.durations, np.float64), axis=-1), axis=-1)
 
     def sample(self, t: jax.Array, derivative: int = 0) -> jax.Array:
         """Positions (or a derivative) at absolute times ``t``: ``[B, N, len(t), 2]``."""
@@ -88,6 +107,7 @@ class PlanResult:
             "reached": r.reached,
             "min_distance_waypoints": r.min_distance_waypoints,
             "min_distance_smooth": r.min_distance_smooth,
+            "time_scale": r.time_scale,
             "trajectory.coeffs": r.trajectory.coeffs,
             "trajectory.durations": r.trajectory.durations,
         }
@@ -166,6 +186,7 @@ class PlanResult:
             reached=arr["reached"],
             min_distance_waypoints=arr["min_distance_waypoints"],
             min_distance_smooth=arr["min_distance_smooth"],
+            time_scale=arr.get("time_scale", np.ones(arr["min_distance_smooth"].shape, np.float32)),
             dt=static["dt"],
             arena_half_size=static["arena_half_size"],
             safe_distance=static["safe_distance"],
@@ -211,6 +232,16 @@ def _check_batch(name: str, x: np.ndarray, tail: tuple[int | None, ...]) -> None
         raise ValueError(f"{name} must be finite (found NaN or inf)")
 
 
+def _check_retime(retime: Any) -> tuple[float, ...]:
+    try:
+        out = tuple(float(x) for x in retime)
+    except TypeError:
+        raise TypeError(f"retime must be a sequence of floats, got {retime!r}") from None
+    if not all(np.isfinite(out)) or any(x <= 1.0 for x in out) or list(out) != sorted(set(out)):
+        raise ValueError(f"retime must be increasing finite factors > 1, got {retime!r}")
+    return out
+
+
 class HybridPlanner:
     """Front-end + back-end, configurable independently.
 
@@ -230,6 +261,9 @@ class HybridPlanner:
       team_sizes: the team sizes the front-end serves (default: any size >= 1).
       hold_goal: replace a robot's waypoints after it first reaches its goal by a glide onto the
         goal (``hold_at_goal``).
+      retime: increasing stretch factors (> 1) tried, in order, on a scene whose plan is not
+        feasible (module doc; our choice, the paper keeps the front-end's timing); ``()`` never
+        stretches. Only for ``min_snap_corridor`` with the world's dynamics rows.
     """
 
     def __init__(
@@ -241,6 +275,7 @@ class HybridPlanner:
         team_sizes: tuple[int, ...] | None = None,
         hold_goal: bool = True,
         solver: str | None = None,
+        retime: tuple[float, ...] = RETIME,
     ):
         if backend not in qp.METHODS:
             raise ValueError(f"backend must be one of {qp.METHODS}, got {backend!r}")
@@ -257,7 +292,8 @@ class HybridPlanner:
         self.options, self.solver_options = qp.split_overrides(**self.backend_options)
         self.team_sizes = team_sizes
         self.hold_goal = hold_goal
-        self._compiled: dict[tuple[str, int, int], Callable] = {}
+        self.retime = _check_retime(retime)
+        self._compiled: dict[tuple[str, int, int, float], Callable] = {}
         self.traces = 0  # how many times a program was traced (one per kind and input shape)
 
     def env_params(self, num_robots: int) -> EnvParams:
@@ -296,6 +332,40 @@ class HybridPlanner:
         validate_params(params)
         return params
 
+    def _backend(self, params: EnvParams, wp: jax.Array, scale: float = 1.0) -> dict[str, Any]:
+        """The back-end on waypoints ``[B, N, T+1, 2]``, each segment lasting ``scale * dt``: the
+        ``PlanResult`` fields it decides."""
+        step = float(params.dt) * scale
+        total = step * (wp.shape[-2] - 1)
+        metric_times = jnp.asarray(sample_times(total, METRIC_INTERVAL), jnp.float32)
+        dense_times = jnp.asarray(sample_times(total, DENSE_INTERVAL), jnp.float32)
+        # The plan must be drivable in this world and keep its robots apart; it ends with the
+        # front-end's final velocity (zero for a robot at rest on its goal).
+        end_vel = (wp[..., -1, :] - wp[..., -2, :]) / step
+        traj = qp.smooth(
+            wp,
+            step,
+            method=self.backend,
+            world=params,
+            end_vel=end_vel,
+            options=self.options,
+            solver_options=self.solver_options,
+        )
+        pts = traj.evaluate(metric_times)  # [B, N, M, 2] on Table V's grid
+        dense = traj.evaluate(dense_times)
+        return {
+            "trajectory": traj,
+            "backend": {
+                "cost_comfort": qp.cost_comfort(pts),
+                "cost_smooth": qp.cost_smooth(pts),
+                "cost_energy": qp.cost_energy(pts, METRIC_INTERVAL),
+                "path_length": qp.path_length(pts),
+            },
+            "status": traj.status,
+            "min_distance_smooth": qp.min_pairwise_distance(dense),
+            "time_scale": jnp.full(wp.shape[:1], scale, jnp.float32),
+        }
+
     def _result(
         self,
         params: EnvParams,
@@ -305,48 +375,50 @@ class HybridPlanner:
         reached: jax.Array,
     ) -> PlanResult:
         """The back-end on waypoints ``[B, N, T+1, 2]``; ``reached [B, T, N]`` after each step."""
-        total = float(params.dt) * (wp.shape[-2] - 1)
-        metric_times = jnp.asarray(sample_times(total, METRIC_INTERVAL), jnp.float32)
-        dense_times = jnp.asarray(sample_times(total, DENSE_INTERVAL), jnp.float32)
-        # The plan must be drivable in this world and keep its robots apart; it ends with the
-        # front-end's final velocity (zero for a robot at rest on its goal).
-        end_vel = (wp[..., -1, :] - wp[..., -2, :]) / params.dt
-        traj = qp.smooth(
-            wp,
-            params.dt,
-            method=self.backend,
-            world=params,
-            end_vel=end_vel,
-            options=self.options,
-            solver_options=self.solver_options,
-        )
-        pts = traj.evaluate(metric_times)  # [B, N, M, 2] on Table V's grid
-        dense = traj.evaluate(dense_times)
         arrival, ever = _first_arrival(reached)
         return PlanResult(
             waypoints=wp,
             goals=goals,
-            trajectory=traj,
             frontend=frontend,
-            backend={
-                "cost_comfort": qp.cost_comfort(pts),
-                "cost_smooth": qp.cost_smooth(pts),
-                "cost_energy": qp.cost_energy(pts, METRIC_INTERVAL),
-                "path_length": qp.path_length(pts),
-            },
-            status=traj.status,
             arrival_step=arrival,
             reached=ever,
             min_distance_waypoints=qp.min_pairwise_distance(wp),
-            min_distance_smooth=qp.min_pairwise_distance(dense),
             dt=float(params.dt),
             arena_half_size=float(params.arena_half_size),
             safe_distance=float(params.safe_distance),
             goal_radius=float(params.goal_radius),
+            **self._backend(params, wp),
         )
 
-    def _program(self, kind: str, batch: int, n: int) -> Callable:
-        key = (kind, batch, n)
+    def _retimed(self, res: PlanResult) -> PlanResult:
+        """``res`` with every scene that is not feasible planned again on stretched time (the
+        first factor of ``retime`` that makes it feasible; module doc)."""
+        if not self.retime or self.backend != "min_snap_corridor" or not self.options.dynamics:
+            return res
+        todo = np.flatnonzero(~np.asarray(res.status.feasible).all(axis=-1))
+        n = res.waypoints.shape[1]
+        for scale in self.retime:
+            if todo.size == 0:
+                break
+            bucket = 1 << int(todo.size - 1).bit_length()  # few shapes, few compiles
+            idx = np.concatenate([todo, np.full(bucket - todo.size, todo[0])])
+            new = self._program("retime", bucket, n, scale)(res.waypoints[idx])
+            ok = np.asarray(new["status"].feasible).all(axis=-1)[: todo.size]
+            if ok.any():
+                src = np.flatnonzero(ok)
+                dst = todo[src]
+
+                def put(a, b, dst=dst, src=src):
+                    return a.at[dst].set(b[src])
+
+                res = res.replace(
+                    **{k: jax.tree.map(put, getattr(res, k), v) for k, v in new.items()}
+                )
+            todo = todo[~ok]
+        return res
+
+    def _program(self, kind: str, batch: int, n: int, scale: float = 1.0) -> Callable:
+        key = (kind, batch, n, scale)
         if key not in self._compiled:
             params = self.env_params(n)
             hold = self.hold_goal
@@ -368,7 +440,11 @@ class HybridPlanner:
                 reached = jnp.swapaxes(d < params.goal_radius, -1, -2)
                 return self._result(params, wp, goals, {}, reached)
 
-            self._compiled[key] = jax.jit(plan if kind == "plan" else smooth)
+            def retime(wp):
+                self.traces += 1
+                return self._backend(params, wp, scale)
+
+            self._compiled[key] = jax.jit({"plan": plan, "smooth": smooth, "retime": retime}[kind])
         return self._compiled[key]
 
     def plan(self, starts: Any, goals: Any, key: jax.Array | None = None) -> PlanResult:
@@ -380,6 +456,7 @@ class HybridPlanner:
         s, g, single = self._check(starts, goals)
         key = jax.random.PRNGKey(0) if key is None else key
         res = self._program("plan", *s.shape[:2])(jnp.asarray(s), jnp.asarray(g), key)
+        res = self._retimed(res)
         return jax.tree.map(lambda x: x[0], res) if single else res
 
     def smooth(self, waypoints: Any, goals: Any = None) -> PlanResult:
@@ -407,4 +484,5 @@ class HybridPlanner:
         self._team_params(w.shape[1])
         program = self._program("smooth", *w.shape[:2])
         res = program(jnp.asarray(w, jnp.float32), jnp.asarray(g, jnp.float32))
+        res = self._retimed(res)
         return jax.tree.map(lambda x: x[0], res) if single else res

@@ -101,7 +101,7 @@ def _draw_plan(ax, r: Any, boxes: tuple[float, float] | None = None, legend: boo
     from matplotlib.patches import Rectangle
 
     wp = r.waypoints  # [N, T+1, 2]
-    t = np.arange(0.0, (wp.shape[1] - 1) * r.dt + 1e-9, r.dt / 5)
+    t = np.arange(0.0, float(np.max(r.duration)) + 1e-9, r.dt / 5)
     smooth = np.asarray(r.sample(t))
     for i, c in enumerate(robot_colors(wp.shape[0])):
         ax.plot(wp[i, :, 0], wp[i, :, 1], "--", color=c, lw=1.0, alpha=0.8)
@@ -158,8 +158,7 @@ def closest_approach(result: Any, interval: float = 0.01) -> tuple[float, float,
     """``(distance, time, i, j)``: the smallest centre distance of one scene's smooth
     trajectories, sampled every ``interval`` s, when it happens and between which robots."""
     r = result
-    total = (r.waypoints.shape[1] - 1) * r.dt
-    t = np.arange(0.0, total + 1e-9, interval)
+    t = np.arange(0.0, float(np.max(r.duration)) + 1e-9, interval)
     pos = np.asarray(r.sample(t))  # [N, T, 2]
     n = pos.shape[0]
     d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)  # [N, N, T]
@@ -221,7 +220,7 @@ def plot_profile(
     if not 0 <= robot < n:
         raise ValueError(f"robot must be in [0, {n}), got {robot}")
     wp = r.waypoints[robot]  # [T+1, 2]
-    dt = r.dt
+    dt = r.dt * float(r.time_scale)  # the plan's time per waypoint
     tw = np.arange(wp.shape[0]) * dt
     t = np.linspace(0.0, tw[-1], 500)
     fine = [np.asarray(r.trajectory.evaluate(t, d)[robot]) for d in range(4)]
@@ -264,8 +263,7 @@ def animate_plan(
     from matplotlib.patches import Circle
 
     r = _scene(result, scene)
-    total = (r.waypoints.shape[-2] - 1) * r.dt
-    t = np.linspace(0.0, total, frames)
+    t = np.linspace(0.0, float(np.max(r.duration)), frames)
     pos = np.asarray(r.sample(t))  # [N, F, 2]
     radius = r.safe_distance / 2
     fig = new_figure((4.6, 4.6))

@@ -23,7 +23,8 @@ LONG = {
     "make test": "the whole test suite (this file is part of it)",
     "make demo": "creates .venv and installs the project; its command is run below",
     "python -m experiments.report --readme": "rewrites the documents; --check is run below",
-    "python -m experiments.bench_plan --targets --figure docs/results/backend/separation.png": (
+    "python -m experiments.bench_plan --targets --figure docs/results/backend/separation.png "
+    "--out docs/results/backend/targets.json": (
         "the back-end's targets on 3 x 64 scenes (about 20 min); its parts are tested in "
         "test_planner.py and test_qp_world.py"
     ),

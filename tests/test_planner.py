@@ -128,6 +128,55 @@ def test_save_and_load_round_trip_exactly(batch, tmp_path):
         PlanResult.load(tmp_path / "cut.json")
 
 
+def _top_speed_turn(accel: float) -> np.ndarray:
+    """One robot's waypoints ``[1, 41, 2]`` driven by the world itself: 12 steps of the action
+    ``accel * (1, 1)``, then 28 of ``accel * (1, -1)`` (a sharp turn; at ``accel = 1`` the robot
+    is at the world's top speed of 0.4 m/s per axis, where the continuous action bound leaves no
+    room to turn inside the boxes on the front-end's timing)."""
+    v, x, pts = np.zeros(2), np.array([-0.8, -0.3]), []
+    pts.append(x.copy())
+    for k in range(40):
+        v = 0.75 * v + 0.1 * accel * np.array([1.0, 1.0 if k < 12 else -1.0])
+        x = x + 0.1 * v
+        pts.append(x.copy())
+    return np.asarray(pts)[None]
+
+
+def test_infeasible_scene_is_stretched_until_drivable(policy):
+    """A scene with no drivable plan on the front-end's timing is planned again, stretched by
+    the first factor of ``retime`` that makes it feasible; the feasible scene of the same batch
+    is left exactly as it was; ``retime=()`` keeps the timing and flags the scene."""
+    wp = np.concatenate([_top_speed_turn(0.5)[None], _top_speed_turn(1.0)[None]])  # [2, 1, 41, 2]
+    fixed = HybridPlanner(policy, retime=()).smooth(wp)
+    assert np.asarray(fixed.status.feasible).ravel().tolist() == [True, False]
+    assert np.asarray(fixed.time_scale).tolist() == [1.0, 1.0]
+    planner = HybridPlanner(policy)
+    res = planner.smooth(wp)
+    assert np.asarray(res.time_scale).tolist() == pytest.approx([1.0, 1.1])
+    assert bool(np.asarray(res.status.feasible).all())
+    np.testing.assert_allclose(res.duration, [4.0, 4.4], rtol=1e-6)
+    np.testing.assert_array_equal(res.trajectory.coeffs[0], fixed.trajectory.coeffs[0])
+    np.testing.assert_array_equal(res.status.iterations[0], fixed.status.iterations[0])
+    params = planner.env_params(1)
+    act, _ = qp.action_profile(res.trajectory, params)
+    before, _ = qp.action_profile(fixed.trajectory, params)
+    assert float(act[1, 0]) <= 1.0 + 1e-3 < float(before[1, 0])
+    second = jax.tree.map(lambda x: x[1], res.trajectory)
+    steps = qp.step_actions(second, params)  # the world's actions over its 4.4 s
+    assert steps.shape[-2] >= 43 and float(jnp.abs(steps).max()) <= 1.0 + 1e-3
+    # the stretched plan keeps its boxes: within 0.1 m per axis of the polyline on the stretched
+    # clock at every 0.05 s sample
+    t = np.arange(89) * 0.05
+    centre = np.stack([np.interp(t, np.arange(41) * 0.11, wp[1, 0, :, a]) for a in (0, 1)], -1)
+    assert float(np.abs(np.asarray(res.sample(t))[1, 0] - centre).max()) <= 0.1 + 1e-3
+    with pytest.raises(ValueError, match=r"retime must be increasing finite factors > 1"):
+        HybridPlanner(policy, retime=(1.2, 1.1))
+    with pytest.raises(ValueError, match=r"retime must be increasing finite factors > 1"):
+        HybridPlanner(policy, retime=(0.9,))
+    with pytest.raises(TypeError, match=r"retime must be a sequence of floats"):
+        HybridPlanner(policy, retime=1.1)
+
+
 def test_decentralized_execution(policy):
     """Robot 0's first move depends only on what robot 0 senses."""
     obs = dict(FIELDS, sensing_radius=0.6, num_neighbors=1)
