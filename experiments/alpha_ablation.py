@@ -223,7 +223,9 @@ test = evaluate_seeds(run_dir, members, cases)
 chunk = test["chunk"]  # checkpoints count chunks from 1, eval.csv from 0
 chosen_steps = next(float(r["env_steps"]) for r in evals if int(r["chunk"]) == chunk - 1)
 test_lines = [
-    f"| alpha_init | test success, {' | '.join(f'{c.num_robots} robots' for c in cases)} | "
+    "| alpha_init | "
+    + " | ".join(f"test success, {c.num_robots} robots" for c in cases)
+    + " | "
     + " | ".join(f"collision episodes, {c.num_robots} robots" for c in cases)
     + " |",
     "|---:|" + "---:|" * (2 * len(cases)),

@@ -128,10 +128,14 @@ def _peak_action(traj: qp.Trajectory, params: EnvParams) -> tuple[np.ndarray, np
 
 def _drive_deviation(traj: qp.Trajectory, params: EnvParams) -> np.ndarray:
     """Largest distance ``[B]`` between the world driven by the plan's step actions (clipped to
-    the action range, as the world does) and the plan at every step."""
+    the action range, as the world does) and the plan, at every whole step of each scene's own
+    plan (a stretched plan is driven to its end)."""
     env = MultiRobotEnv()
-    steps = int(params.episode_length)
-    actions = jnp.swapaxes(qp.step_actions(traj, params)[..., :steps, :], -2, -3)  # [B, S, N, 2]
+    durations = np.asarray(traj.durations, np.float64)
+    actions = jnp.swapaxes(qp.step_actions(traj, params), -2, -3)  # [B, S, N, 2]
+    steps = actions.shape[-3]
+    own = np.floor(np.max(np.sum(durations, -1), -1) / float(params.dt) + 1e-6).astype(int)  # [B]
+    own = np.minimum(own, steps)
     plan = jnp.swapaxes(traj.evaluate(jnp.arange(1, steps + 1) * params.dt), -2, -3)
     start = traj.evaluate(jnp.zeros(1))[..., 0, :]  # [B, N, 2]
 
@@ -145,7 +149,9 @@ def _drive_deviation(traj: qp.Trajectory, params: EnvParams) -> np.ndarray:
         return jax.lax.scan(step, st, acts)[1]
 
     driven = jax.jit(jax.vmap(drive))(start, actions)
-    return np.asarray(jnp.max(jnp.linalg.norm(driven - plan, axis=-1), axis=(-1, -2)))
+    dev = np.asarray(jnp.max(jnp.linalg.norm(driven - plan, axis=-1), axis=-1))  # [B, S]
+    mask = np.arange(1, dev.shape[-1] + 1)[None] <= own[:, None]  # past a scene's end: not its plan
+    return np.max(np.where(mask, dev, 0.0), axis=-1)
 
 
 def _snap(traj: qp.Trajectory) -> np.ndarray:
@@ -222,6 +228,8 @@ def targets(
         "scenes_feasible": int(np.sum(scene.feasible)),
         "scenes_fallback": int(np.sum(scene.fallback)),
         "retimed": {f"{f:g}": int(np.sum(np.isclose(scale, f))) for f in np.unique(scale) if f > 1},
+        # re-planned: not feasible on the front-end's timing (then stretched, or still infeasible)
+        "scenes_infeasible_on_timing": int(np.sum(scale > 1) + np.sum(~np.asarray(scene.feasible))),
     }
     if figure:
         _separation_figure(front, idx, keep, r_paper, r_new, safe, figure)
@@ -243,51 +251,12 @@ def targets(
             "max": float(rel.max()) if rel.size else None,
             "within_2pct": float(np.mean(rel <= 0.02)) if rel.size else None,
         }
-    print(targets_md(out))
+    from experiments.report import backend_status_md, backend_targets_md
+
+    print(f"\n## {n} robots, arena {2 * half:g} m, {steps} steps: {len(idx)} scenes, "
+          f"{out['kept']} whose waypoints keep {safe} m (planned in {t_new:.1f} s)\n")  # fmt: skip
+    print(backend_targets_md({"sizes": [out]}) + "\n\n" + backend_status_md({"sizes": [out]}))
     return out
-
-
-def targets_md(res: dict) -> str:
-    """One team size's targets (a ``targets`` result) as markdown."""
-    lines = [
-        f"## {res['robots']} robots, arena {res['arena']:g} m, {res['steps']} steps: "
-        f"{res['scenes']} scenes, {res['kept']} whose waypoints keep the safe distance "
-        f"(planned in {res['planned_s']} s)",
-        "",
-        "| back-end | scenes broken (of those kept) | min distance (m) | traj. action > 1 |"
-        " peak action | traj. speed > max | drive deviation max (m) |",
-        "|---|---:|---:|---:|---:|---:|---:|",
-    ]
-    for key, name in (("paper", "paper corridor QP"), ("ours", "world rows (ours)")):
-        b = res["backends"][key]
-        md = "nan" if b["min_distance_kept"] is None else f"{b['min_distance_kept']:.3f}"
-        lines.append(
-            f"| {name} | {b['broken']} / {res['kept']} (all: {b['broken_all']}) | {md} | "
-            f"{100 * b['action_over']:.1f} % | {b['peak_action']:.3f} | "
-            f"{100 * b['speed_over']:.1f} % | {b['drive_deviation']:.2e} |"
-        )
-    st = res["status"]
-    reasons = ", ".join(f"{k} {v}" for k, v in st["reasons"].items())
-    retimed = ", ".join(f"{v} by {k}" for k, v in st["retimed"].items()) or "none"
-    lines += [
-        "",
-        f"status per trajectory ({st['trajectories']}): {reasons}; feasible "
-        f"{100 * st['feasible']:.1f} %, safe {100 * st['safe']:.1f} %, relaxed {st['relaxed']}, "
-        f"crowded {st['crowded']}, separation row binding {st['separation_binding']}; IPM steps "
-        f"median {st['ipm_median']:.0f} / max {st['ipm_max']}",
-        f"per scene: all safe {st['scenes_safe']} / {res['scenes']}, all feasible "
-        f"{st['scenes_feasible']}, any fallback {st['scenes_fallback']}; stretched: {retimed}",
-    ]
-    for key, name in (("paper", "the paper's QP"), ("no_separation", "the world rows without "
-                                                          "separation")):  # fmt: skip
-        sn = res["snap"][key]
-        if sn["trajectories"]:
-            lines.append(
-                f"snap cost against {name} where no separation row binds "
-                f"({sn['trajectories']} traj.): median {100 * sn['median']:+.2f} %, max "
-                f"{100 * sn['max']:+.2f} %, within 2 %: {100 * sn['within_2pct']:.0f} %"
-            )
-    return "\n".join(lines)
 
 
 def _separation_figure(front, idx, keep, r_paper, r_new, safe: float, path: str) -> None:

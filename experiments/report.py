@@ -401,12 +401,15 @@ def backend_targets_md(res: dict[str, Any]) -> str:
 
 
 def backend_status_md(res: dict[str, Any]) -> str:
-    """The default back-end's status and snap cost on the targets' scenes."""
+    """The default back-end's status and snap cost on the targets' scenes (and, for a whole
+    results file, the command that wrote it)."""
     lines = [
         "| robots | trajectories | converged / max. iterations / infeasible (reason) | feasible "
-        "| scenes stretched (factor: count) | scenes with a fallback | snap vs. no separation "
-        "rows: median, max, within 2 % | snap vs. paper's QP: median, within 2 % |",
-        "|---:|---:|---|---:|---|---:|---|---|",
+        "| scenes not feasible on the front-end's timing | of those, stretched (factor: count) "
+        "| scenes with a fallback | snap vs. no separation rows: median, max, within 2 % | "
+        "snap vs. paper's QP: median, within 2 % | safe / relaxed / crowded / separation row "
+        "binding (trajectories) | interior-point steps: median, max |",
+        "|---:|---:|---|---:|---:|---|---:|---|---|---|---|",
     ]
     for size in res["sizes"]:
         st, sn = size["status"], size["snap"]
@@ -422,9 +425,14 @@ def backend_status_md(res: dict[str, Any]) -> str:
 
         lines.append(
             f"| {size['robots']} | {st['trajectories']} | {reasons} | {100 * st['feasible']:.1f} %"
-            f" | {stretched} | {st['scenes_fallback']} | {snap(sn['no_separation'], True)} | "
-            f"{snap(sn['paper'], False)} |"
+            f" | {st['scenes_infeasible_on_timing']} / {size['scenes']} | {stretched} | "
+            f"{st['scenes_fallback']} | {snap(sn['no_separation'], True)} | "
+            f"{snap(sn['paper'], False)} | {round(st['safe'] * st['trajectories'])} / "
+            f"{st['relaxed']} / {st['crowded']} / {st['separation_binding']} | "
+            f"{st['ipm_median']:.0f}, {st['ipm_max']} |"
         )
+    if "command" not in res:  # one size, printed by the benchmark itself
+        return "\n".join(lines)
     return "\n".join(lines) + (
         f"\n\n`{res['command']}`: {res['seconds']} s on {res['device']}, solver "
         f"`{res['solver']}`, scenes from root key {res['seed']}."

@@ -406,7 +406,7 @@ def test_notebook_runs_top_to_bottom_with_a_tiny_budget(tmp_path, monkeypatch):
     assert np.asarray(summary["final_validation_success"]).shape == (2, 2)
     assert np.asarray(summary["final_alpha"]).shape == (2, 2)
     # every member evaluated on test scenes at the checkpoint chosen on validation
-    assert "| alpha_init | test success, 3 robots | 6 robots |" in text
+    assert "| alpha_init | test success, 3 robots | test success, 6 robots |" in text
     assert set(summary["test"]) == {"0.01", "0.2"} and summary["test_episodes"] == 8
     per_case = summary["test"]["0.2"]
     assert sorted(per_case) == ["random-3-50", "random-6-100"]
