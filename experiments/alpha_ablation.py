@@ -30,13 +30,15 @@
 # - (c) the validation success (the run's held-out validation scenes, `eval_cases` of the
 #   config, evaluated at every checkpoint) with its min-max spread over seeds;
 #
-# and tabulates the best and the final validation success per initial alpha.
+# and tabulates the best and the final validation success per initial alpha, then evaluates
+# every member on test scenes (disjoint from the validation ones) at the checkpoint chosen on
+# validation. The budget is the shipped MASAC's: 300k world-steps per run, 8 runs in one program.
 #
 # Parameters (papermill convention, next cell): `run_dir` is the run to read. The committed
 # outputs come from
 #
 #     python -m experiments.train --preset cpu --seeds 2 --alpha-inits 0.01 0.05 0.1 0.2 \
-#         --total-env-steps 200000 --eval-episodes 100 --out runs/alpha_ablation
+#         --total-env-steps 300000 --eval-episodes 100 --out runs/alpha_ablation
 #     jupyter execute --inplace experiments/alpha_ablation.ipynb
 #
 # With `MASAC_ABLATION_BUDGET=tiny` the notebook first trains a seconds-long run through the
