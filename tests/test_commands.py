@@ -28,6 +28,13 @@ LONG = {
         "the back-end's targets on 3 x 64 scenes (about 20 min); its parts are tested in "
         "test_planner.py and test_qp_world.py"
     ),
+    "python -m experiments.bench_env --quick": (
+        "a benchmark (minutes, against JaxMARL from the bench extra); its world is tested in "
+        "test_env.py"
+    ),
+    "python -m experiments.bench_plan --batches 1 64 256 --reps 3": (
+        "a benchmark (about 3 min); the planner is tested in test_planner.py"
+    ),
     "python -m experiments.evaluate --runs runs/cpu3 runs/maddpg3 runs/matd33 runs/maac3 "
     "--out docs/results/evaluate": (
         "regenerates the committed results from the four learners' training runs (about 25 "

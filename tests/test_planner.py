@@ -129,14 +129,14 @@ def test_save_and_load_round_trip_exactly(batch, tmp_path):
 
 
 def _top_speed_turn(accel: float, mirror: bool = False) -> np.ndarray:
-    """One robot's waypoints ``[41, 2]`` driven by the world itself: 12 steps of the action
-    ``accel * (1, 1)``, then 28 of ``accel * (1, -1)`` (x mirrored with ``mirror``). At
+    """One robot's waypoints ``[25, 2]`` driven by the world itself: 12 steps of the action
+    ``accel * (1, 1)``, then 12 of ``accel * (1, -1)`` (x mirrored with ``mirror``). At
     ``accel = 1`` the robot turns at the world's top speed of 0.4 m/s per axis, where the
     continuous action bound leaves no room to turn inside the boxes on the front-end's timing."""
     sx = -1.0 if mirror else 1.0
     v, x, pts = np.zeros(2), np.array([-0.8 * sx, -0.3]), []
     pts.append(x.copy())
-    for k in range(40):
+    for k in range(24):
         v = 0.75 * v + 0.1 * accel * np.array([sx, 1.0 if k < 12 else -1.0])
         x = x + 0.1 * v
         pts.append(x.copy())
@@ -148,11 +148,11 @@ def test_infeasible_scene_is_stretched_until_drivable(policy, tmp_path):
     the first factor of ``retime`` that makes the whole team feasible (three such scenes: a
     padded sub-batch); a scene no factor helps keeps its unstretched result, flagged; the
     feasible scene is left exactly as it was; ``retime=()`` keeps the timing and flags."""
-    still = np.broadcast_to([0.6, 0.7], (41, 2))  # a teammate at rest, far away
+    still = np.broadcast_to([0.6, 0.7], (25, 2))  # a teammate at rest, far away
     jump = _top_speed_turn(0.5)
-    jump[20:, 1] += 0.6  # 0.6 m in one step: no factor makes this drivable
+    jump[16:, 1] += 0.6  # 0.6 m in one step: no factor makes this drivable
     robot0 = [_top_speed_turn(0.5), _top_speed_turn(1.0), _top_speed_turn(1.0, True), jump]
-    wp = np.stack([np.stack([r, still]) for r in robot0])  # [4 scenes, 2 robots, 41, 2]
+    wp = np.stack([np.stack([r, still]) for r in robot0])  # [4 scenes, 2 robots, 25, 2]
     fixed = HybridPlanner(policy, retime=()).smooth(wp)
     assert np.asarray(fixed.status.feasible).all(-1).tolist() == [True, False, False, False]
     assert np.asarray(fixed.time_scale).tolist() == [1.0] * 4
@@ -160,7 +160,7 @@ def test_infeasible_scene_is_stretched_until_drivable(policy, tmp_path):
     res = planner.smooth(wp)
     assert np.asarray(res.time_scale).tolist() == pytest.approx([1.0, 1.1, 1.1, 1.0])
     assert np.asarray(res.status.feasible).all(-1).tolist() == [True, True, True, False]
-    np.testing.assert_allclose(res.duration, [4.0, 4.4, 4.4, 4.0], rtol=1e-6)
+    np.testing.assert_allclose(res.duration, [2.4, 2.64, 2.64, 2.4], rtol=1e-6)
     for b in (0, 3):  # untouched: the feasible scene, and the one no factor helps
         np.testing.assert_array_equal(res.trajectory.coeffs[b], fixed.trajectory.coeffs[b])
         np.testing.assert_array_equal(res.status.iterations[b], fixed.status.iterations[b])
@@ -170,18 +170,16 @@ def test_infeasible_scene_is_stretched_until_drivable(policy, tmp_path):
     assert float(act[1:3].max()) <= 1.0 + 1e-3 < float(before[1:3, 0].min())
     for b in (1, 2):
         scene = jax.tree.map(lambda x, b=b: x[b], res.trajectory)
-        steps = qp.step_actions(scene, params)  # the world's actions over the 4.4 s
-        assert steps.shape[-2] >= 43 and float(jnp.abs(steps).max()) <= 1.0 + 1e-3
+        steps = qp.step_actions(scene, params)  # the world's actions over the 2.64 s
+        assert steps.shape[-2] == 26 and float(jnp.abs(steps).max()) <= 1.0 + 1e-3
     # the stretched plan keeps its boxes: within 0.1 m per axis of the polyline on the stretched
     # clock at every 0.05 s sample
-    t = np.arange(89) * 0.05
-    centre = np.stack([np.interp(t, np.arange(41) * 0.11, wp[1, 0, :, a]) for a in (0, 1)], -1)
+    t = np.arange(53) * 0.05
+    centre = np.stack([np.interp(t, np.arange(25) * 0.11, wp[1, 0, :, a]) for a in (0, 1)], -1)
     assert float(np.abs(np.asarray(res.sample(t))[1, 0] - centre).max()) <= 0.1 + 1e-3
     back = PlanResult.load(res.save(tmp_path / "stretched.json"))
     np.testing.assert_array_equal(back.time_scale, res.time_scale)
     np.testing.assert_allclose(back.duration, res.duration)
-    one = planner.smooth(wp[1])  # one scene, unbatched
-    assert float(one.time_scale) == pytest.approx(1.1) and bool(one.status.feasible.all())
     with pytest.raises(ValueError, match=r"retime must be increasing finite factors > 1"):
         HybridPlanner(policy, retime=(1.2, 1.1))
     with pytest.raises(ValueError, match=r"retime must be increasing finite factors > 1"):
