@@ -38,7 +38,7 @@ from envs import EnvParams, MultiRobotEnv, scenarios
 from experiments._cli import CORRIDORS
 from masac_jax.baselines.orca import world_config
 from masac_jax.evaluate import EVAL_SEED
-from masac_jax.planner import HybridPlanner
+from masac_jax.planner import HybridPlanner, PlanResult
 from masac_jax.policy import load_pretrained
 from qp.corridor import build_corridor_qp
 
@@ -126,15 +126,15 @@ def _peak_action(traj: qp.Trajectory, params: EnvParams) -> tuple[np.ndarray, np
     return np.asarray(act), np.asarray(spd)
 
 
-def _drive_deviation(traj: qp.Trajectory, params: EnvParams) -> np.ndarray:
+def _drive_deviation(res: PlanResult, params: EnvParams) -> np.ndarray:
     """Largest distance ``[B]`` between the world driven by the plan's step actions (clipped to
     the action range, as the world does) and the plan, at every whole step of each scene's own
     plan (a stretched plan is driven to its end)."""
     env = MultiRobotEnv()
-    durations = np.asarray(traj.durations, np.float64)
+    traj = res.trajectory
     actions = jnp.swapaxes(qp.step_actions(traj, params), -2, -3)  # [B, S, N, 2]
     steps = actions.shape[-3]
-    own = np.floor(np.max(np.sum(durations, -1), -1) / float(params.dt) + 1e-6).astype(int)  # [B]
+    own = np.floor(res.duration / float(params.dt) + 1e-6).astype(int)  # [B]
     own = np.minimum(own, steps)
     plan = jnp.swapaxes(traj.evaluate(jnp.arange(1, steps + 1) * params.dt), -2, -3)
     start = traj.evaluate(jnp.zeros(1))[..., 0, :]  # [B, N, 2]
@@ -208,7 +208,7 @@ def targets(
             "action_over": float(np.mean(act > 1 + SLACK)),
             "peak_action": float(act.max()),
             "speed_over": float(np.mean(spd > float(params.max_speed) * (1 + SLACK))),
-            "drive_deviation": float(_drive_deviation(r.trajectory, params).max()),
+            "drive_deviation": float(_drive_deviation(r, params).max()),
         }
     st = r_new.status
     reason = np.bincount(np.asarray(st.reason).ravel(), minlength=len(qp.Reason))
