@@ -1,12 +1,13 @@
-"""Batched dense Cholesky factorization and solves in plain XLA ops (no LAPACK custom calls).
+"""Batched dense Cholesky factorization and solves for the interior point's Newton matrices.
 
-jaxlib's batched LAPACK kernels (QR, triangular solve) deadlocked on a 2-core CPU when two of them
-ran concurrently at batch >= 128 (each blocks a pool thread waiting for its own batch tasks), so
-the interior-point solver factors its Newton matrices with these. Blocked right-looking Cholesky
-``A = L L^T`` as a loop over block columns (the program size does not grow with the matrix;
-measured: a 196 x 196 batch of 48 compiles in 0.7 s and factors in 2.3x the time of LAPACK, an
-unrolled version in 1x but 30 s of compilation), keeping the inverses of the diagonal blocks so a
-solve is a short loop of matrix-vector products.
+The factorization is LAPACK's batched ``potrf`` (``jnp.linalg.cholesky``: one custom call for the
+whole batch; a non-positive-definite matrix gives NaN, which the interior point flags as a stalled
+step); the inverses of the factor's diagonal blocks and the solves
+are plain XLA ops (a log-depth block inversion, then a short loop of matrix-vector products per
+solve). jaxlib's batched LAPACK triangular solve and QR deadlocked on a 2-core CPU when two of
+them ran concurrently at batch >= 128, so no triangular solve goes through LAPACK here
+(``tests/test_qp_core.py::test_large_batch_does_not_hang`` runs the interior point at 384
+problems).
 """
 
 from __future__ import annotations
@@ -30,52 +31,44 @@ class Factor(NamedTuple):
     n: int  # size before padding
 
 
-def _small_cholesky(a: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """``L`` and ``L^-1`` of SPD blocks ``a [B, n, n]``, column by column (``n`` steps each)."""
-    n = a.shape[-1]
-    eye = jnp.eye(n, dtype=a.dtype)
-    idx = jnp.arange(n)
+def _lower_inverse(low: jax.Array) -> jax.Array:
+    """``L^-1`` of lower-triangular blocks ``low [B, n, n]``: padded with an identity to a power
+    of two, then ``[[A, 0], [C, D]]^-1 = [[A^-1, 0], [-D^-1 C A^-1, D^-1]]`` with ``A`` and ``D``
+    inverted together, one halving per level (a few batched matrix products, log2 n levels)."""
+    b, n, _ = low.shape
+    size = 1 << max(n - 1, 0).bit_length()
+    if size > n:
+        low = jnp.pad(low, ((0, 0), (0, size - n), (0, size - n)))
+        low = low + jnp.diag(jnp.concatenate([jnp.zeros(n), jnp.ones(size - n)]).astype(low.dtype))
 
-    def col(j, carry):
-        a, low = carry
-        d = jnp.sqrt(jnp.maximum(a[:, j, j], 1e-30))  # [B]
-        c = a[:, :, j] / d[:, None] * (idx >= j)  # column j of L (zero above j)
-        return a - c[:, :, None] * c[:, None, :], low.at[:, :, j].set(c)
+    def inverse(m: jax.Array) -> jax.Array:
+        h = m.shape[-1] // 2
+        if h == 0:
+            return 1.0 / m
+        k = m.shape[0]
+        both = inverse(jnp.concatenate([m[:, :h, :h], m[:, h:, h:]]))  # [2k, h, h]
+        ai, di = both[:k], both[k:]
+        ci = -jnp.einsum("bij,bjk,bkl->bil", di, m[:, h:, :h], ai)
+        top = jnp.concatenate([ai, jnp.zeros_like(ai)], -1)
+        return jnp.concatenate([top, jnp.concatenate([ci, di], -1)], -2)
 
-    _, low = jax.lax.fori_loop(0, n, col, (a, jnp.zeros_like(a)))
-
-    def inv_row(i, inv):  # forward substitution on the identity: row i of L^-1
-        acc = jnp.einsum("bk,bkj->bj", low[:, i, :] * (idx < i), inv)
-        return inv.at[:, i, :].set((eye[i] - acc) / low[:, i, i][:, None])
-
-    return low, jax.lax.fori_loop(0, n, inv_row, jnp.zeros_like(a))
+    return inverse(low)[:, :n, :n]
 
 
 def cholesky(a: jax.Array) -> Factor:
-    """Cholesky factor of SPD matrices ``a [B, n, n]``."""
+    """Cholesky factor of SPD matrices ``a [B, n, n]``: LAPACK's ``potrf`` (one custom call for
+    the batch), then the inverses of the diagonal blocks in plain XLA ops."""
     b, n, _ = a.shape
     nb = -(-n // BLOCK)
     size = nb * BLOCK
     if size > n:
         pad = jnp.concatenate([jnp.zeros(n, a.dtype), jnp.ones(size - n, a.dtype)])
         a = jnp.pad(a, ((0, 0), (0, size - n), (0, size - n))) + jnp.diag(pad)
-    block_of = jnp.arange(size) // BLOCK
-
-    def step(j, carry):
-        a, low, inv = carry  # a: the Schur complement (meaningful from block j on)
-        d = jax.lax.dynamic_slice(a, (0, j * BLOCK, j * BLOCK), (b, BLOCK, BLOCK))
-        ld, li = _small_cholesky(d)
-        col = jax.lax.dynamic_slice(a, (0, 0, j * BLOCK), (b, size, BLOCK))
-        panel = jnp.where((block_of > j)[None, :, None], jnp.einsum("bik,bjk->bij", col, li), 0.0)
-        a = a - jnp.einsum("bik,bjk->bij", panel, panel)
-        low = jax.lax.dynamic_update_slice(
-            low, jax.lax.dynamic_update_slice(panel, ld, (0, j * BLOCK, 0)), (0, 0, j * BLOCK)
-        )
-        return a, low, jax.lax.dynamic_update_slice(inv, li[:, None], (0, j, 0, 0))
-
-    init = (a, jnp.zeros_like(a), jnp.zeros((b, nb, BLOCK, BLOCK), a.dtype))
-    _, low, inv = jax.lax.fori_loop(0, nb, step, init)
-    return Factor(low, inv, n)
+    low = jnp.linalg.cholesky(a)
+    k = jnp.arange(nb)
+    diag = low.reshape(b, nb, BLOCK, nb, BLOCK)[:, k, :, k, :]  # [nb, B, BLOCK, BLOCK]
+    inv = _lower_inverse(jnp.swapaxes(diag, 0, 1).reshape(b * nb, BLOCK, BLOCK))
+    return Factor(low, inv.reshape(b, nb, BLOCK, BLOCK), n)
 
 
 def solve(f: Factor, rhs: jax.Array) -> jax.Array:

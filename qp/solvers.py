@@ -848,13 +848,18 @@ def _ipm_group(g, rows: Rows, x0, j_half0, opts: SolverOptions) -> QPResult:
     whole group iterating."""
     b = x0.shape[0]
     state = _ipm_init(g, rows, x0, opts.tol)
-    used = 0
+    plan, used = [], 0  # (steps, problems kept) per stage; full-group stages merged into one loop
     for steps, frac in IPM_STAGES:
         steps = opts.ipm_max_iter - used if steps is None else min(steps, opts.ipm_max_iter - used)
         if steps <= 0:
             break
         used += steps
         k = min(b, max(IPM_MIN_KEEP, b // frac))
+        if plan and plan[-1][1] == k == b:
+            plan[-1] = (plan[-1][0] + steps, b)  # the same iterations, one loop less to compile
+        else:
+            plan.append((steps, k))
+    for steps, k in plan:
         if k >= b:
             state = _ipm_run(g, rows, j_half0, state, steps, opts.tol)
             continue
