@@ -66,8 +66,11 @@ def _time(fn, reps: int) -> tuple[float, float]:
 
 
 def _accuracy(cq, coeffs: np.ndarray, viol: np.ndarray, j_ref: np.ndarray) -> str:
+    """Snap-cost error against the reference where it solved (``j_ref`` NaN elsewhere), and
+    the largest violation."""
     n = min(coeffs.shape[0], j_ref.shape[0])
-    rel = np.abs(snap_cost_of(cq, coeffs[:n]) - j_ref[:n]) / j_ref[:n]
+    ok = np.isfinite(j_ref[:n])
+    rel = np.abs(snap_cost_of(cq, coeffs[:n][ok]) - j_ref[:n][ok]) / j_ref[:n][ok]
     return f"{np.median(rel):.1e} / {rel.max():.1e} | {viol.max():.1e}"
 
 
@@ -80,11 +83,13 @@ def batches(sizes: list[int], reps: int, c_max: int, box_max: int) -> None:
     pb_ref = problem(st, pool[:ref_n])
     t0 = time.perf_counter()
     xs, res = ipm_solve(pb_ref)
-    j_ref = snap_cost_of(cq, coefficients(pb_ref, xs))
+    solved = res < 1e-6
+    j_ref = np.where(solved, snap_cost_of(cq, coefficients(pb_ref, xs)), np.nan)
     print(f"QP per trajectory: {2 * cq.num_vars} variables, {2 * cq.num_rows} rows + "
           f"{pb_ref.rows.normal.shape[1] * pb_ref.rows.normal.shape[2]} separation rows; "
-          f"reference (float64 interior point, {3 * ref_n} trajectories, KKT residual "
-          f"{res.max():.0e}): {time.perf_counter() - t0:.0f} s")  # fmt: skip
+          f"reference (float64 interior point, {3 * ref_n} trajectories, {int(solved.sum())} "
+          f"solved, KKT residual {res[solved].max():.0e}, the rest without a feasible point): "
+          f"{time.perf_counter() - t0:.0f} s")  # fmt: skip
     print(f"device: {jax.devices()[0].device_kind}, jax {jax.__version__}, float32\n")
     print("| scenes | solver | ms / trajectory | x C osqp | first call (s) | converged | steps "
           "(median / max) | rel. snap-cost error (median / max) | max violation |")  # fmt: skip

@@ -166,7 +166,9 @@ def snap_cost_of(cq: corridor.CorridorQP, coeffs: np.ndarray) -> np.ndarray:
 def ipm_solve(pb: Problem, iters: int = 100, tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
     """Mehrotra predictor-corrector interior point for ``min |x|^2/2 s.t. lo <= A x <= hi``, one
     problem at a time in dense float64 numpy: an independent, tight reference (20-40 Newton steps
-    to 1e-9). Returns ``xi [P, A nz]`` and the largest final KKT residual per problem ``[P]``."""
+    to 1e-9). Returns ``xi [P, A nz]`` and the largest final KKT residual per problem ``[P]``;
+    a problem without a feasible point stops where its Newton matrix leaves float64's range
+    (``inf`` residual)."""
     out = np.zeros((pb.num, pb.x0.shape[1] * pb.x0.shape[2]))
     res = np.zeros(pb.num)
     for i in range(pb.num):
@@ -193,7 +195,10 @@ def _ipm_one(cm: np.ndarray, h: np.ndarray, iters: int, tol: float) -> tuple[np.
         if res < tol:
             break
         w = z / s
-        chol = np.linalg.cholesky(np.eye(n) + (cm.T * w) @ cm)
+        try:
+            chol = np.linalg.cholesky(np.eye(n) + (cm.T * w) @ cm)
+        except np.linalg.LinAlgError:  # the duals diverge: no feasible point
+            return x, np.inf
 
         def direction(r_c, w=w, r_d=r_d, r_p=r_p, s=s, z=z, chol=chol):
             rhs = -r_d - cm.T @ (w * (r_p - r_c / z))
