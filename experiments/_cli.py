@@ -11,6 +11,7 @@ __all__ = [
     "add_solver",
     "command",
     "parser",
+    "retime_option",
     "run_cli",
     "solver_options",
     "split_names",
@@ -30,9 +31,9 @@ def parser(prog: str, doc: str) -> argparse.ArgumentParser:
 
 
 def add_solver(ap: argparse.ArgumentParser) -> None:
-    """``--solver admm|boxosqp|...`` (the QP solver of the ``min_snap_corridor`` back-end) and
+    """``--solver admm|boxosqp|...`` (the QP solver of the ``min_snap_corridor`` back-end),
     ``--corridor world|paper`` (its rows: the world's dynamics and separation rows, or the
-    paper's plain safety-zone QP)."""
+    paper's plain safety-zone QP) and ``--retime`` (the planner's stretch factors)."""
     import qp
 
     ap.add_argument(
@@ -49,6 +50,16 @@ def add_solver(ap: argparse.ArgumentParser) -> None:
         "inter-robot separation rows) or 'paper' (the paper's plain safety-zone QP with its "
         "|v| <= 1, |a| <= 1 bounds)",
     )
+    ap.add_argument(
+        "--retime",
+        type=float,
+        nargs="*",
+        default=None,
+        metavar="FACTOR",
+        help="stretch factors (> 1, increasing) tried on a scene with no drivable plan on the "
+        "front-end's timing (default: HybridPlanner's, masac_jax.planner.RETIME; no factor: "
+        "keep the front-end's timing)",
+    )
 
 
 CORRIDORS = {"world": {}, "paper": {"dynamics": False, "separation": False}}
@@ -61,6 +72,12 @@ def solver_options(args: argparse.Namespace) -> dict[str, Any]:
     if args.solver:
         out["solver"] = args.solver
     return out
+
+
+def retime_option(args: argparse.Namespace) -> dict[str, Any]:
+    """``HybridPlanner``'s ``retime`` keyword as ``--retime`` gives it (none when not given)."""
+    factors = getattr(args, "retime", None)
+    return {} if factors is None else {"retime": tuple(factors)}
 
 
 def split_names(value: str) -> list[str]:

@@ -48,6 +48,7 @@ from experiments._cli import (
     add_solver,
     command,
     parser,
+    retime_option,
     solver_options,
     split_names,
     validate_names,
@@ -122,6 +123,7 @@ def run(
     table5_frontend: str = "masac",
     backends: tuple[str, ...] | None = None,
     backend_options: dict[str, Any] | None = None,
+    retime: tuple[float, ...] | None = None,
     command: str = "python -m experiments.evaluate",
     progress: bool = True,
 ) -> dict[str, Any]:
@@ -132,6 +134,7 @@ def run(
     policy; both before any work.
     """
     import qp
+    from masac_jax.planner import RETIME
 
     t_start = time.perf_counter()
     methods = tuple(validate_names("method", list(methods), METHODS))
@@ -209,6 +212,7 @@ def run(
             "masac": masac[1] if masac else None,
             "policy_info": masac[0].info if masac else None,
             "backend_options": dict(backend_options or {}),
+            "retime": list(RETIME if retime is None else retime),
             "jax": jax.__version__,
         },
         "methods": {m.name: {"label": m.label, "implemented": m.implemented} for m in all_methods},
@@ -226,7 +230,7 @@ def run(
             "frontend": t5_method.name,
             "label": t5_method.label,
             "cases": evaluation.smooth_with_backends(
-                t5_method, table5, rollouts, backends, backend_options
+                t5_method, table5, rollouts, backends, backend_options, retime
             ),
         },
     }
@@ -382,6 +386,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         table5_frontend=a.table5_frontend,
         backends=tuple(split_names(a.backends)) if a.backends else None,
         backend_options=solver_options(a) or None,
+        retime=retime_option(a).get("retime"),
         command=" ".join(["python -m experiments.evaluate", *argv]),
         progress=not a.no_progress,
     )

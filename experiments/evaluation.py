@@ -402,13 +402,15 @@ def smooth_with_backends(
     rollouts: dict[tuple[str, str], Episodes],
     backends: Sequence[str],
     backend_options: dict[str, Any] | None = None,
+    retime: tuple[float, ...] | None = None,
 ) -> dict[str, Any]:
     """Table V: each back-end on ``method``'s waypoints (its rollouts of each case, held at the
     goal once reached), smoothed by ``HybridPlanner.smooth``: per case and back-end, the means of
     the metrics over robots and scenes, the separations, what the world's robots need to follow
     the plans (``qp.action_profile`` every 0.01 s: the peak per-axis action ``|a + (damping/dt)
     v| / max_accel`` and speed, and the shares of trajectories above the world's bounds), the
-    solver's record and the scenes the planner stretched to be drivable (``time_scale > 1``)."""
+    solver's record and the scenes the planner stretched to be drivable (``time_scale > 1``; its
+    stretch factors are ``retime``, default ``HybridPlanner``'s)."""
     import qp
     from masac_jax.planner import HybridPlanner, hold_at_goal
 
@@ -423,6 +425,7 @@ def smooth_with_backends(
                 backend=b,
                 backend_options=backend_options,
                 env=env_overrides(case.params),
+                **({} if retime is None else {"retime": retime}),
             )
             res = planner.smooth(wp, ep.goals).to_numpy()
             row = {k: float(v.mean()) for k, v in res.backend.items()}

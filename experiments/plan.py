@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments._cli import add_solver, command, parser, solver_options
+from experiments._cli import add_solver, command, parser, retime_option, solver_options
 
 __all__ = ["cli", "main"]
 
@@ -138,7 +138,11 @@ def main(argv: list[str] | None = None) -> Any:
     frontend, fe_label = load_frontend(args.frontend, EnvParams(arena_half_size=h))
     options = solver_options(args)
     planner = HybridPlanner(
-        frontend, backend=args.backend, backend_options=options, env={"arena_half_size": h}
+        frontend,
+        backend=args.backend,
+        backend_options=options,
+        env={"arena_half_size": h},
+        **retime_option(args),
     )
     t0 = time.perf_counter()
     res = planner.plan(starts, goals, jax.random.PRNGKey(args.seed))

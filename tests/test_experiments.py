@@ -25,7 +25,8 @@ ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOK = ROOT / "experiments" / "alpha_ablation.ipynb"
 # The quick run below skips a few parts to stay fast (each costs compile time, not new code):
 # ORCA with WORLD_TUNED (the same controller, other settings), the one_sided scene and two of the
-# four back-ends. Its Fig. 6 scene is bilateral (12 robots, their 1.22 m arena), Fig. 7's crossing.
+# four back-ends, and the stretching of infeasible scenes (tests/test_planner.py tests it). Its
+# Fig. 6 scene is bilateral (12 robots, their 1.22 m arena), Fig. 7's crossing.
 METHODS = "masac,masac_filtered,orca,maddpg,matd3,maac"
 FIG6 = "bilateral"
 SCENES = "crossing"
@@ -128,6 +129,7 @@ def _quick_run(policy_dir, run_dir, maddpg_run_dir, out):
             BACKENDS,
             "--solver",
             "admm",
+            "--retime",
             "--no-progress",
         ]
     )
@@ -153,6 +155,7 @@ def test_quick_run_writes_tables_json_and_figures(quick):
         "table5",
     }
     assert data["settings"]["backend_options"] == {"solver": "admm"}
+    assert data["settings"]["retime"] == []
     assert list(data["methods"]) == METHODS.split(",")
     # MADDPG's row is the validated seed of its run (or its shipped policy); the others are empty
     assert data["methods"]["maddpg"]["implemented"]
@@ -411,3 +414,29 @@ def test_notebook_runs_top_to_bottom_with_a_tiny_budget(tmp_path, monkeypatch):
     per_case = summary["test"]["0.2"]
     assert sorted(per_case) == ["random-3-50", "random-6-100"]
     assert all(len(v["success"]) == 2 for v in per_case.values())
+
+
+def test_plan_speed_table_renders_ratios_and_the_command():
+    """bench_plan's speed results: ratios to RVO2 and to the smallest batch, per row."""
+    sp = {
+        "scenes": 8,
+        "reps": 2,
+        "rvo2_ms": 0.5,
+        "batches": [
+            {"batch": 1, "planner_ms": 40.0, "frontend_ms": 2.0, "stretched": 1},
+            {"batch": 8, "planner_ms": 30.0, "frontend_ms": 1.0, "stretched": 1},
+        ],
+    }
+    md = report.plan_speed_md(sp)
+    assert "| 1 | 40.00 | 2.00 | 0.500 | 80.0 | 1.00 | 1 |" in md
+    assert "| 8 | 30.00 | 1.00 | 0.500 | 60.0 | 0.75 | 1 |" in md
+    doc = dict(command="python -m experiments.bench_plan", seconds=3, device="cpu", jax="0")
+    doc.update(machine="x86_64, 2 cores", solver="auto", seed=1, speed=sp)
+    assert md in report.plan_speed_md(doc) and "median of 2 passes" in report.plan_speed_md(doc)
+
+
+def test_plan_speed_refuses_batches_that_do_not_divide_the_scenes():
+    from experiments import bench_plan
+
+    with pytest.raises(ValueError, match=r"--batches must divide the scene count 4"):
+        bench_plan.speed([1, 3], 1, None, pool=4)

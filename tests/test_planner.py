@@ -156,7 +156,7 @@ def test_infeasible_scene_is_stretched_until_drivable(policy, tmp_path):
     fixed = HybridPlanner(policy, retime=()).smooth(wp)
     assert np.asarray(fixed.status.feasible).all(-1).tolist() == [True, False, False, False]
     assert np.asarray(fixed.time_scale).tolist() == [1.0] * 4
-    planner = HybridPlanner(policy)
+    planner = HybridPlanner(policy, retime=(1.1, 1.5))  # two of RETIME's factors: fewer compiles
     res = planner.smooth(wp)
     assert np.asarray(res.time_scale).tolist() == pytest.approx([1.0, 1.1, 1.1, 1.0])
     assert np.asarray(res.status.feasible).all(-1).tolist() == [True, True, True, False]
