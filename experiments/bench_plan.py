@@ -5,10 +5,12 @@
     python -m experiments.bench_plan --quick          # smoke run of both
 
 **Speed.** Random 3-robot scenes from a seed disjoint from the evaluation seed, planned by the
-shipped policy and the default back-end (``min_snap_corridor`` with the world's rows), per scene
-at each batch size (first call excluded, median of repeats), and the RVO2 C++ library (``pyrvo``,
-one simulator per scene, ``world_config`` parameters, the episode's steps) on the same scenes in
-the same process. The front-end alone (``polyline`` back-end) is timed too.
+shipped policy and the default back-end (``min_snap_corridor`` with the world's rows): every batch
+size plans the same scenes (all of them, in calls of that many scenes; a warm-up pass compiles,
+then the median of repeated passes), so batch 1 is the mean over the scenes planned one at a
+time, stretched scenes included. The RVO2 C++ library (``pyrvo``, one simulator per scene,
+``world_config`` parameters, the episode's steps) runs on the same scenes in the same process. The
+front-end alone (``polyline`` back-end) is timed too.
 
 **Targets.** For 3 robots (default arena, 50 steps; the first 64 scenes whose waypoints keep
 ``safe_distance``), 6 robots (default arena, 100 steps) and 12 robots (3 m arena, 100 steps), the
@@ -26,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 
@@ -57,11 +60,11 @@ def _scenes(n: int, num: int, half: float, seed: int) -> tuple[np.ndarray, np.nd
 
 
 def _time(fn, reps: int) -> float:
-    """Median wall time of ``fn()`` over ``reps`` calls."""
+    """Median wall time of ``fn()`` (a list of ``PlanResult``) over ``reps`` calls."""
     ts = []
     for _ in range(reps):
         t0 = time.perf_counter()
-        jax.block_until_ready(fn())
+        jax.block_until_ready([r.trajectory.coeffs for r in fn()])
         ts.append(time.perf_counter() - t0)
     return float(np.median(ts))
 
@@ -91,34 +94,43 @@ def rvo2_seconds(starts: np.ndarray, goals: np.ndarray, params: EnvParams) -> fl
     return time.perf_counter() - t0
 
 
-def speed(batches: list[int], reps: int, solver: str | None) -> None:
+def speed(batches: list[int], reps: int, solver: str | None, pool: int | None = None) -> dict:
+    """Per-scene time at each batch size over the same ``pool`` scenes (default: the largest
+    batch), planned in calls of ``batch`` scenes: a warm-up pass first (it compiles the batch's
+    program and the stretching's sub-batch programs that these scenes use), then the median of
+    ``reps`` timed passes. Returns the results (``experiments.report.plan_speed_md`` renders
+    them)."""
+    from experiments.report import plan_speed_md
+
+    pool = max(batches) if pool is None else pool
+    bad = [b for b in batches if b < 1 or pool % b]
+    if bad:
+        raise ValueError(f"--batches must divide the scene count {pool} (--scenes), got {bad}")
     policy = load_pretrained()
     params = EnvParams()
     full = HybridPlanner(policy, solver=solver)
     front = HybridPlanner(policy, backend="polyline")
-    starts, goals = _scenes(3, max(batches), 1.0, SEED)
-    print(f"device: {jax.devices()[0].device_kind}, jax {jax.__version__}; 3-robot random scenes")
-    print(
-        "\n| batch | planner (ms/scene) | front-end only (ms/scene) | RVO2 (ms/scene) |"
-        " planner / RVO2 |"
-    )
-    print("|---:|---:|---:|---:|---:|")
-    per_scene = {}
+    starts, goals = _scenes(3, pool, 1.0, SEED)
+    t_rvo = float(np.median([rvo2_seconds(starts, goals, params) for _ in range(reps)])) / pool
+    res = {"scenes": pool, "reps": reps, "rvo2_ms": 1e3 * t_rvo, "batches": []}
     for b in batches:
-        s, g = starts[:b], goals[:b]
-        full.plan(s, g)  # compile
-        front.plan(s, g)
-        t_full = _time(lambda s=s, g=g: full.plan(s, g).trajectory.coeffs, reps) / b
-        t_front = _time(lambda s=s, g=g: front.plan(s, g).trajectory.coeffs, reps) / b
-        n_rvo = min(b, 64)
-        t_rvo = rvo2_seconds(s[:n_rvo], g[:n_rvo], params) / n_rvo
-        per_scene[b] = t_full
-        print(f"| {b} | {1e3 * t_full:.2f} | {1e3 * t_front:.2f} | {1e3 * t_rvo:.3f} | "
-              f"{t_full / t_rvo:.1f} |", flush=True)  # fmt: skip
-    top = max(batches)
-    print(
-        f"\nper scene, batch {top} against batch 1: {per_scene[top] / per_scene[min(batches)]:.2f}x"
-    )
+
+        def run_all(planner, b=b):
+            return [planner.plan(starts[i : i + b], goals[i : i + b]) for i in range(0, pool, b)]
+
+        warm = run_all(full)  # compiles, stretching's programs included
+        run_all(front)
+        res["batches"].append(
+            {
+                "batch": b,
+                "planner_ms": 1e3 * _time(lambda: run_all(full), reps) / pool,
+                "frontend_ms": 1e3 * _time(lambda: run_all(front), reps) / pool,
+                "stretched": sum(int(np.sum(np.asarray(r.time_scale) > 1)) for r in warm),
+            }
+        )
+        print(f"batch {b}: {res['batches'][-1]}", flush=True)
+    print("\n" + plan_speed_md(res))
+    return res
 
 
 def _peak_action(traj: qp.Trajectory, params: EnvParams) -> tuple[np.ndarray, np.ndarray]:
@@ -284,7 +296,9 @@ def _separation_figure(front, idx, keep, r_paper, r_new, safe: float, path: str)
     print(f"wrote {path}: scene {b}, paper's QP {paper_d[b]:.3f} m")
 
 
-def _write_targets(path: str, results: list[dict], solver: str | None, seconds: float) -> None:
+def _write(path: str, solver: str | None, seconds: float, **results) -> None:
+    """The results file of either mode: the command, scenes' key, solver, machine and time."""
+    import platform
     from pathlib import Path
 
     doc = {
@@ -292,8 +306,10 @@ def _write_targets(path: str, results: list[dict], solver: str | None, seconds: 
         "seed": SEED,
         "solver": solver or qp.SolverOptions().solver,
         "device": jax.devices()[0].device_kind,
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+        "jax": jax.__version__,
         "seconds": round(seconds),
-        "sizes": results,
+        **results,
     }
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_text(json.dumps(doc, indent=1) + "\n")
@@ -305,6 +321,12 @@ def main() -> None:
     ap.add_argument("--targets", action="store_true", help="the safety and drivability targets")
     ap.add_argument("--batches", type=int, nargs="*", default=None)
     ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument(
+        "--scenes",
+        type=int,
+        default=None,
+        help="speed: scenes every batch size plans (default: the largest batch)",
+    )
     ap.add_argument("--solver", default=None, help=f"one of {qp.SOLVERS} (default: the library's)")
     ap.add_argument(
         "--sizes", type=int, nargs="*", default=[3, 6, 12], help="--targets: team sizes (3, 6, 12)"
@@ -318,8 +340,9 @@ def main() -> None:
     ap.add_argument(
         "--out",
         default=None,
-        help="--targets: write the results as JSON here (docs/results/backend/targets.json is the "
-        "committed one, rendered into docs/backend.md by experiments.report)",
+        help="write the results as JSON here (committed: docs/results/backend/targets.json with "
+        "--targets, docs/results/backend/speed.json without; experiments.report renders them "
+        "into the documents)",
     )
     args = ap.parse_args()
     t0 = time.perf_counter()
@@ -336,10 +359,12 @@ def main() -> None:
                 targets(n, half, steps, num, args.solver, args.figure if n == 3 else None)
             )
             if args.out:  # after every size, so a stopped run keeps what it measured
-                _write_targets(args.out, results, args.solver, time.perf_counter() - t0)
+                _write(args.out, args.solver, time.perf_counter() - t0, sizes=results)
     else:
         batches = args.batches or ([1, 4] if args.quick else [1, 64, 256])
-        speed(batches, 1 if args.quick else args.reps, args.solver)
+        res = speed(batches, 1 if args.quick else args.reps, args.solver, args.scenes)
+        if args.out:
+            _write(args.out, args.solver, time.perf_counter() - t0, speed=res)
     print(f"\ntotal {time.perf_counter() - t0:.0f} s")
 
 

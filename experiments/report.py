@@ -42,6 +42,7 @@ __all__ = [
     "TABLES",
     "main",
     "render_document",
+    "plan_speed_md",
     "stale_tables",
     "tables_markdown",
 ]
@@ -60,6 +61,7 @@ SOURCES = {
     **_BASELINE_SOURCES,
     "ablation": ROOT / "experiments" / "alpha_ablation.ipynb",
     "backend": ROOT / "docs" / "results" / "backend" / "targets.json",
+    "plan_speed": ROOT / "docs" / "results" / "backend" / "speed.json",
 }
 """The committed results files, by name (a learned baseline's is absent until one is shipped)."""
 DOCUMENTS = (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")))
@@ -439,6 +441,32 @@ def backend_status_md(res: dict[str, Any]) -> str:
     )
 
 
+def plan_speed_md(res: dict[str, Any]) -> str:
+    """``HybridPlanner.plan``'s time per scene by batch size against RVO2 (``bench_plan --out``;
+    for a whole results file, the command and machine that wrote it)."""
+    sp = res.get("speed", res)
+    one = sp["batches"][0]["planner_ms"]
+    lines = [
+        f"| batch (scenes per call) | planner (ms/scene) | front-end only (ms/scene) | RVO2 "
+        f"(ms/scene) | planner / RVO2 | per scene against batch {sp['batches'][0]['batch']} | "
+        f"scenes stretched (of {sp['scenes']}) |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for b in sp["batches"]:
+        lines.append(
+            f"| {b['batch']} | {b['planner_ms']:.2f} | {b['frontend_ms']:.2f} | "
+            f"{sp['rvo2_ms']:.3f} | {b['planner_ms'] / sp['rvo2_ms']:.1f} | "
+            f"{b['planner_ms'] / one:.2f} | {b['stretched']} |"
+        )
+    if "command" not in res:
+        return "\n".join(lines)
+    return "\n".join(lines) + (
+        f"\n\n`{res['command']}`: {res['seconds']} s on {res['device']} ({res['machine']}, jax "
+        f"{res['jax']}), solver `{res['solver']}`, {sp['scenes']} scenes from root key "
+        f"{res['seed']}, median of {sp['reps']} passes."
+    )
+
+
 TABLES: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
     "table3": ("evaluate", table3_md),
     "seeds": ("evaluate", seeds_md),
@@ -456,6 +484,7 @@ TABLES: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
     "ablation": ("ablation", ablation_md),
     "backend_targets": ("backend", backend_targets_md),
     "backend_status": ("backend", backend_status_md),
+    "plan_speed": ("plan_speed", plan_speed_md),
 }
 """The tables a document can mark: the results file (``SOURCES``) and the renderer of each."""
 

@@ -32,8 +32,10 @@ LONG = {
         "a benchmark (minutes, against JaxMARL from the bench extra); its world is tested in "
         "test_env.py"
     ),
-    "python -m experiments.bench_plan --batches 1 64 256 --reps 3": (
-        "a benchmark (about 3 min); the planner is tested in test_planner.py"
+    "python -m experiments.bench_plan --batches 1 64 256 --reps 3 "
+    "--out docs/results/backend/speed.json": (
+        "a benchmark (about 5 min) that rewrites a committed results file; the planner is tested "
+        "in test_planner.py, the table's renderer in test_experiments.py"
     ),
     "python -m experiments.evaluate --runs runs/cpu3 runs/maddpg3 runs/matd33 runs/maac3 "
     "--out docs/results/evaluate": (
