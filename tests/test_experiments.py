@@ -25,8 +25,10 @@ ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOK = ROOT / "experiments" / "alpha_ablation.ipynb"
 # The quick run below skips a few parts to stay fast (each costs compile time, not new code):
 # ORCA with WORLD_TUNED (the same controller, other settings), the one_sided scene and two of the
-# four back-ends, and the stretching of infeasible scenes (tests/test_planner.py tests it). Its
-# Fig. 6 scene is bilateral (12 robots, their 1.22 m arena), Fig. 7's crossing.
+# four back-ends; its corridor back-end is the paper's plain QP (--corridor paper) without the
+# stretching of infeasible scenes (the world's rows and the stretching are the planner's default,
+# tested in tests/test_planner.py). Its Fig. 6 scene is bilateral (12 robots, their 1.22 m arena),
+# Fig. 7's crossing.
 METHODS = "masac,masac_filtered,orca,maddpg,matd3,maac"
 FIG6 = "bilateral"
 SCENES = "crossing"
@@ -129,6 +131,8 @@ def _quick_run(policy_dir, run_dir, maddpg_run_dir, out):
             BACKENDS,
             "--solver",
             "admm",
+            "--corridor",
+            "paper",
             "--retime",
             "--no-progress",
         ]
@@ -154,7 +158,11 @@ def test_quick_run_writes_tables_json_and_figures(quick):
         "learning_curves",
         "table5",
     }
-    assert data["settings"]["backend_options"] == {"solver": "admm"}
+    assert data["settings"]["backend_options"] == {
+        "dynamics": False,
+        "separation": False,
+        "solver": "admm",
+    }
     assert data["settings"]["retime"] == []
     assert list(data["methods"]) == METHODS.split(",")
     # MADDPG's row is the validated seed of its run (or its shipped policy); the others are empty
