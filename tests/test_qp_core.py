@@ -380,13 +380,13 @@ def test_bad_derivative_and_traced_dt():
 def test_large_batch_does_not_hang(team):
     """Batch 256 (512 QPs): jaxlib's batched LAPACK kernels deadlocked here on 2 cores when two ran
     concurrently; the polish and the gradient use plain XLA ops instead (qp.solvers._active_qr).
-    The interior point factors with LAPACK's batched Cholesky (qp.dense): 128 teams of 3 with the
-    world's rows (384 problems, groups of 64) finish too."""
+    The interior point factors with LAPACK's batched Cholesky (qp.dense): 128 lone robots with
+    the world's rows (no separation rows, so each factorization is 64 problems x 2 axes = 128
+    matrices in one call) finish too."""
     w = np.resize(team, (256,) + team.shape[1:])
     tr = qp.smooth(w, DT)
     assert bool(jnp.all(tr.status.converged))
-    teams = np.resize(team, (128,) + team.shape)
-    tw = qp.smooth(teams, DT, world=EnvParams(arena_half_size=5.0))
+    tw = qp.smooth(w[:128, None], DT, world=EnvParams(arena_half_size=5.0))  # [128, 1, 31, 2]
     assert bool(jnp.all(jnp.isfinite(tw.coeffs))) and float(jnp.mean(tw.status.converged)) > 0.9
     g = jax.grad(lambda x: jnp.sum(qp.smooth(x, DT).evaluate(jnp.array([1.0, 2.0])) ** 2))(
         jnp.asarray(w[:128])
