@@ -6,8 +6,8 @@ step); the inverses of the factor's diagonal blocks and the solves
 are plain XLA ops (a log-depth block inversion, then a short loop of matrix-vector products per
 solve). jaxlib's batched LAPACK triangular solve and QR deadlocked on a 2-core CPU when two of
 them ran concurrently at batch >= 128, so no triangular solve goes through LAPACK here
-(``tests/test_qp_core.py::test_large_batch_does_not_hang`` runs the interior point at 384
-problems).
+(``tests/test_qp_core.py::test_large_batch_does_not_hang`` runs the interior point with 128
+matrices per factorization).
 """
 
 from __future__ import annotations
@@ -31,15 +31,21 @@ class Factor(NamedTuple):
     n: int  # size before padding
 
 
+def _pad_identity(a: jax.Array, size: int) -> jax.Array:
+    """``a [B, n, n]`` padded to ``[B, size, size]`` with an identity block."""
+    n = a.shape[-1]
+    if size == n:
+        return a
+    pad = jnp.concatenate([jnp.zeros(n, a.dtype), jnp.ones(size - n, a.dtype)])
+    return jnp.pad(a, ((0, 0), (0, size - n), (0, size - n))) + jnp.diag(pad)
+
+
 def _lower_inverse(low: jax.Array) -> jax.Array:
     """``L^-1`` of lower-triangular blocks ``low [B, n, n]``: padded with an identity to a power
     of two, then ``[[A, 0], [C, D]]^-1 = [[A^-1, 0], [-D^-1 C A^-1, D^-1]]`` with ``A`` and ``D``
     inverted together, one halving per level (a few batched matrix products, log2 n levels)."""
-    b, n, _ = low.shape
-    size = 1 << max(n - 1, 0).bit_length()
-    if size > n:
-        low = jnp.pad(low, ((0, 0), (0, size - n), (0, size - n)))
-        low = low + jnp.diag(jnp.concatenate([jnp.zeros(n), jnp.ones(size - n)]).astype(low.dtype))
+    n = low.shape[-1]
+    low = _pad_identity(low, 1 << max(n - 1, 0).bit_length())
 
     def inverse(m: jax.Array) -> jax.Array:
         h = m.shape[-1] // 2
@@ -60,11 +66,7 @@ def cholesky(a: jax.Array) -> Factor:
     the batch), then the inverses of the diagonal blocks in plain XLA ops."""
     b, n, _ = a.shape
     nb = -(-n // BLOCK)
-    size = nb * BLOCK
-    if size > n:
-        pad = jnp.concatenate([jnp.zeros(n, a.dtype), jnp.ones(size - n, a.dtype)])
-        a = jnp.pad(a, ((0, 0), (0, size - n), (0, size - n))) + jnp.diag(pad)
-    low = jnp.linalg.cholesky(a)
+    low = jnp.linalg.cholesky(_pad_identity(a, nb * BLOCK))
     k = jnp.arange(nb)
     diag = low.reshape(b, nb, BLOCK, nb, BLOCK)[:, k, :, k, :]  # [nb, B, BLOCK, BLOCK]
     inv = _lower_inverse(jnp.swapaxes(diag, 0, 1).reshape(b * nb, BLOCK, BLOCK))
