@@ -5,7 +5,8 @@
 and reports the front-end metrics (Table III), each robot's arrival, the back-end metrics
 (Table V), the solver status and the minimum pairwise distance of the smooth trajectories.
 ``HybridPlanner.smooth(waypoints)`` runs the back-end alone on waypoints a user already has.
-Scenes are batched and everything after input validation is one jitted program per input shape.
+Scenes are batched and everything after input validation is jitted, two programs per input shape:
+the front-end's rollouts and the back-end (which ``plan``, ``smooth`` and the stretching share).
 
 A scene whose plan is not ``feasible`` on the front-end's timing (with the world's dynamics rows:
 no drivable trajectory keeps every box, typically waypoints driven at the world's top speed) is
@@ -294,7 +295,7 @@ class HybridPlanner:
         self.hold_goal = hold_goal
         self.retime = _check_retime(retime)
         self._compiled: dict[tuple[str, int, int, float], Callable] = {}
-        self.traces = 0  # how many times a program was traced (one per kind and input shape)
+        self.traces = 0  # how many times a program was traced (once per kind and input shape)
 
     def env_params(self, num_robots: int) -> EnvParams:
         if isinstance(self.frontend, Policy):
@@ -366,28 +367,17 @@ class HybridPlanner:
             "time_scale": jnp.full(wp.shape[:1], scale, jnp.float32),
         }
 
-    def _result(
-        self,
-        params: EnvParams,
-        wp: jax.Array,
-        goals: jax.Array,
-        frontend: dict[str, jax.Array],
-        reached: jax.Array,
-    ) -> PlanResult:
-        """The back-end on waypoints ``[B, N, T+1, 2]``; ``reached [B, T, N]`` after each step."""
-        arrival, ever = _first_arrival(reached)
+    def _result(self, n: int, front: dict[str, Any], back: dict[str, Any]) -> PlanResult:
+        """A ``PlanResult`` from the front-end's program (``front``) and the back-end's
+        (``back``)."""
+        params = self.env_params(n)
         return PlanResult(
-            waypoints=wp,
-            goals=goals,
-            frontend=frontend,
-            arrival_step=arrival,
-            reached=ever,
-            min_distance_waypoints=qp.min_pairwise_distance(wp),
             dt=float(params.dt),
             arena_half_size=float(params.arena_half_size),
             safe_distance=float(params.safe_distance),
             goal_radius=float(params.goal_radius),
-            **self._backend(params, wp),
+            **front,
+            **back,
         )
 
     def _retimed(self, res: PlanResult) -> PlanResult:
@@ -402,7 +392,7 @@ class HybridPlanner:
                 break
             bucket = 1 << int(todo.size - 1).bit_length()  # few shapes, few compiles
             idx = np.concatenate([todo, np.full(bucket - todo.size, todo[0])])
-            new = self._program("retime", bucket, n, scale)(res.waypoints[idx])
+            new = self._program("backend", bucket, n, scale)(res.waypoints[idx])
             ok = np.asarray(new["status"].feasible).all(axis=-1)[: todo.size]
             if ok.any():
                 src = np.flatnonzero(ok)
@@ -418,10 +408,25 @@ class HybridPlanner:
         return res
 
     def _program(self, kind: str, batch: int, n: int, scale: float = 1.0) -> Callable:
+        """The jitted program of one kind and input shape: ``"plan"`` (the front-end's rollouts:
+        waypoints and their metrics), ``"smooth"`` (the same fields from given waypoints) or
+        ``"backend"`` (``_backend`` on waypoints, each step ``scale`` times ``dt``), which
+        ``plan``, ``smooth`` and the stretching share, so the back-end compiles once per shape."""
         key = (kind, batch, n, scale)
         if key not in self._compiled:
             params = self.env_params(n)
             hold = self.hold_goal
+
+            def fields(wp, goals, frontend, reached):
+                arrival, ever = _first_arrival(reached)
+                return {
+                    "waypoints": wp,
+                    "goals": goals,
+                    "frontend": frontend,
+                    "arrival_step": arrival,
+                    "reached": ever,
+                    "min_distance_waypoints": qp.min_pairwise_distance(wp),
+                }
 
             def one_scene(start, goal, k):
                 r = rollout(as_controller(self.frontend, params), start, goal, params, k)
@@ -432,19 +437,20 @@ class HybridPlanner:
                 self.traces += 1
                 keys = jax.random.split(key, starts.shape[0])
                 wp, fm, reached = jax.vmap(one_scene)(starts, goals, keys)
-                return self._result(params, wp, goals, fm, reached)
+                return fields(wp, goals, fm, reached)
 
             def smooth(wp, goals):
                 self.traces += 1
                 d = jnp.linalg.norm(wp[..., 1:, :] - goals[..., None, :], axis=-1)  # [B, N, T]
-                reached = jnp.swapaxes(d < params.goal_radius, -1, -2)
-                return self._result(params, wp, goals, {}, reached)
+                return fields(wp, goals, {}, jnp.swapaxes(d < params.goal_radius, -1, -2))
 
-            def retime(wp):
+            def backend(wp):
                 self.traces += 1
                 return self._backend(params, wp, scale)
 
-            self._compiled[key] = jax.jit({"plan": plan, "smooth": smooth, "retime": retime}[kind])
+            self._compiled[key] = jax.jit(
+                {"plan": plan, "smooth": smooth, "backend": backend}[kind]
+            )
         return self._compiled[key]
 
     def plan(self, starts: Any, goals: Any, key: jax.Array | None = None) -> PlanResult:
@@ -455,8 +461,9 @@ class HybridPlanner:
         """
         s, g, single = self._check(starts, goals)
         key = jax.random.PRNGKey(0) if key is None else key
-        res = self._program("plan", *s.shape[:2])(jnp.asarray(s), jnp.asarray(g), key)
-        res = self._retimed(res)
+        front = self._program("plan", *s.shape[:2])(jnp.asarray(s), jnp.asarray(g), key)
+        back = self._program("backend", *s.shape[:2])(front["waypoints"])
+        res = self._retimed(self._result(s.shape[1], front, back))
         return jax.tree.map(lambda x: x[0], res) if single else res
 
     def smooth(self, waypoints: Any, goals: Any = None) -> PlanResult:
@@ -482,7 +489,9 @@ class HybridPlanner:
         single = w.ndim == 3
         w, g = (w[None], g[None]) if single else (w, g)
         self._team_params(w.shape[1])
-        program = self._program("smooth", *w.shape[:2])
-        res = program(jnp.asarray(w, jnp.float32), jnp.asarray(g, jnp.float32))
-        res = self._retimed(res)
+        front = self._program("smooth", *w.shape[:2])(
+            jnp.asarray(w, jnp.float32), jnp.asarray(g, jnp.float32)
+        )
+        back = self._program("backend", *w.shape[:2])(front["waypoints"])
+        res = self._retimed(self._result(w.shape[1], front, back))
         return jax.tree.map(lambda x: x[0], res) if single else res

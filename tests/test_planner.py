@@ -51,13 +51,16 @@ def batch(policy):
 def test_batch_equals_unbatched_and_no_recompile(batch):
     planner, starts, goals, res = batch
     assert res.waypoints.shape == (4, 3, 51, 2)
-    assert planner.traces == 1
+    assert planner.traces == 2  # the front-end's program and the back-end's
     one = planner.plan(starts[2], goals[2])
     assert np.allclose(one.waypoints, res.waypoints[2], atol=1e-5)
     assert np.allclose(one.trajectory.coeffs, res.trajectory.coeffs[2], atol=1e-4)
     traces = planner.traces
     planner.plan(starts + 0.01, goals - 0.01)  # same shapes, new values
     assert planner.traces == traces
+    again = planner.smooth(res.waypoints, goals)  # the plan's compiled back-end, shared
+    assert planner.traces == traces + 1
+    np.testing.assert_array_equal(again.trajectory.coeffs, res.trajectory.coeffs)
 
 
 def test_plan_reports_the_back_ends_own_result(batch):
