@@ -43,7 +43,8 @@ def _cost_fn(method: str, **opts):
 
 
 def _central_fd(f, w: jax.Array, eps: float, coords: list[tuple[int, int]]) -> np.ndarray:
-    """Central differences of ``f`` at ``w`` along the given ``(waypoint, axis)`` coordinates."""
+    """Central differences of ``f`` at ``w`` along the given ``(waypoint, axis)`` coordinates
+    (``f`` unjitted: ``qp.smooth`` reuses its compiled solve; a jitted ``f`` compiles again)."""
     out = np.zeros(len(coords))
     for n, idx in enumerate(coords):
         e = jnp.zeros_like(w).at[idx].set(eps)
@@ -79,7 +80,7 @@ def test_corridor_grad_matches_finite_differences_with_active_boxes():
         cost = _cost_fn("min_snap_corridor", **TIGHT)
         g = np.asarray(jax.grad(cost)(w))
         coords = _coords(g)
-        fd = _central_fd(jax.jit(cost), w, 1e-6, coords)
+        fd = _central_fd(cost, w, 1e-6, coords)
         gc = np.array([g[c] for c in coords])
         rel = np.abs(gc - fd).max() / np.abs(fd).max()
         n_act = _num_active(tr, np.asarray(w))
@@ -94,7 +95,7 @@ def test_min_snap_grad_matches_finite_differences():
         cost = _cost_fn("min_snap")
         g = np.asarray(jax.grad(cost)(w))
         coords = _coords(g, k=4)
-        fd = _central_fd(jax.jit(cost), w, 1e-6, coords)
+        fd = _central_fd(cost, w, 1e-6, coords)
         gc = np.array([g[c] for c in coords])
         assert np.abs(gc - fd).max() / np.abs(fd).max() < 1e-6
 
@@ -113,7 +114,7 @@ def test_float32_corridor_grad_close_to_float64():
 def _fd_check(cost, w, coords, eps: float = 1e-6) -> float:
     """Largest gradient error at ``coords`` relative to the largest finite difference."""
     g = np.asarray(jax.grad(cost)(w))
-    fd = _central_fd(jax.jit(cost), w, eps, coords)
+    fd = _central_fd(cost, w, eps, coords)
     gc = np.array([g[c] for c in coords])
     return float(np.abs(gc - fd).max() / np.abs(fd).max())
 

@@ -340,22 +340,22 @@ def _subprocess_env(devices: int) -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
-def four_devices(tmp_path_factory) -> Path:
-    """The tiny run of 4 seeds in one process with 4 simulated CPU devices, one seed each."""
+def two_devices(tmp_path_factory) -> Path:
+    """The tiny run of 2 seeds in one process with 2 simulated CPU devices, one seed each."""
     probe = "import jax; print(jax.device_count())"
     got = subprocess.run(
         [sys.executable, "-c", probe],
-        env=_subprocess_env(4),
+        env=_subprocess_env(2),
         cwd=ROOT,
         capture_output=True,
         text=True,
         check=True,
     )
-    assert got.stdout.strip() == "4"
-    out = tmp_path_factory.mktemp("runs") / "four"
+    assert got.stdout.strip() == "2"
+    out = tmp_path_factory.mktemp("runs") / "two"
     subprocess.run(
-        TRAIN + _args(out, seeds=4),
-        env=_subprocess_env(4),
+        TRAIN + _args(out, seeds=2),
+        env=_subprocess_env(2),
         cwd=ROOT,
         check=True,
         capture_output=True,
@@ -363,12 +363,11 @@ def four_devices(tmp_path_factory) -> Path:
     return out
 
 
-def test_sharded_over_four_devices_equals_single_device(four_devices, tmp_path):
-    """One device runs the 4 seeds as one batch, four devices one seed each: XLA may order the
-    batched float operations differently, hence the tolerance."""
-    one = tmp_path / "one"
-    _cli(one, seeds=4)
-    for a, b in zip(_actors(one, 4), _actors(four_devices, 4), strict=True):
+def test_sharded_over_two_devices_equals_single_device(two_devices, straight_run):
+    """One device runs the 2 seeds as one batch (the straight run), two devices one seed each:
+    XLA may order the batched float operations differently, hence the tolerance."""
+    one, _ = straight_run
+    for a, b in zip(_actors(one, 2), _actors(two_devices, 2), strict=True):
         assert _close(a, b, atol=1e-5)
 
 
@@ -398,17 +397,17 @@ def _processes(out: Path, seeds: int, timeout: float = 300) -> list[tuple[int, s
     return [(p.returncode, out) for p, out in zip(procs, outputs, strict=True)]
 
 
-def test_two_processes_equal_one_process_with_one_device_per_seed(four_devices, tmp_path):
+def test_two_processes_equal_one_process_with_one_device_per_seed(two_devices, tmp_path):
     """Two processes with one device each run the same partitioned per-device program (one seed
-    per device) as one process with four devices: seeds 0 and 1 have identical parameters and
-    evaluations, and the logs hold each seed once."""
+    per device) as one process with two devices: identical parameters and evaluations, and the
+    logs hold each seed once."""
     multi = tmp_path / "multi"
     runs = _processes(multi, seeds=2)
     assert all(code == 0 for code, _ in runs), runs
-    a = json.loads((four_devices / "eval.json").read_text())["per_seed"]
+    a = json.loads((two_devices / "eval.json").read_text())["per_seed"]
     b = json.loads((multi / "eval.json").read_text())["per_seed"]
-    assert {k: v[:2] for k, v in a.items()} == b
-    for x, y in zip(_actors(four_devices, 2), _actors(multi, 2), strict=True):
+    assert a == b
+    for x, y in zip(_actors(two_devices, 2), _actors(multi, 2), strict=True):
         assert _identical(x, y)
     rows = (multi / "metrics.csv").read_text().splitlines()
     assert len(rows) == 1 + 4 * 2
