@@ -658,37 +658,8 @@ def boxosqp(
 # ----------------------------------------------------------------------------- interior point
 
 
-PAIR_GRAM_MAX = 1 << 24
-"""Largest ``m nz (nz + 1) / 2`` (float entries) for which the weighted Gram matrices of ``G`` are
-one matrix product with the row outer products (``_gram``); above it, a batched einsum."""
-
-
-def _gram(g: jax.Array):
-    """``weights [X, r] -> G_r^T diag(weights) G_r`` ``[X, nz, nz]`` for the first ``r`` rows of
-    ``g [m, nz]``. Where ``PAIR_GRAM_MAX`` allows, the upper-triangle entries of every row's outer
-    product ``[m, nz (nz + 1) / 2]`` are formed once (outside the interior point's loop), so each
-    Gram matrix is half the flops of ``G^T W G`` and the whole batch is one large matrix product;
-    otherwise a batched einsum."""
-    m, nz = g.shape
-    iu, ju = np.triu_indices(nz)
-    if m * iu.shape[0] > PAIR_GRAM_MAX:
-        return lambda w: jnp.einsum("xm,mn,mk->xnk", w, g[: w.shape[-1]], g[: w.shape[-1]])
-    gb = jax.lax.optimization_barrier(g)  # formed at run time, not folded into a constant
-    outer = gb[:, iu] * gb[:, ju]  # [m, P]
-    pair = np.zeros((nz, nz), np.int64)
-    pair[iu, ju] = np.arange(iu.shape[0])
-    pair[ju, iu] = pair[iu, ju]
-
-    def gram(w):
-        vals = w @ outer[: w.shape[-1]]  # [X, P]
-        return vals[:, pair]
-
-    return gram
-
-
-def _newton_matrix(gram, rows: Rows, omega: jax.Array, joint: bool) -> jax.Array:
-    """``I + A^T diag(omega) A``: ``[B, 2 nz, 2 nz]`` (``joint``) or per axis ``[B, A, nz, nz]``;
-    ``gram = _gram(G)``.
+def _newton_matrix(g: jax.Array, rows: Rows, omega: jax.Array, joint: bool) -> jax.Array:
+    """``I + A^T diag(omega) A``: ``[B, 2 nz, 2 nz]`` (``joint``) or per axis ``[B, A, nz, nz]``.
 
     A separation row on the position row j adds ``omega n n^T`` to the 2x2 axis block of that row,
     so every row of ``G`` carries three weights (xx, yy, xy) and the matrix is three weighted
@@ -696,20 +667,19 @@ def _newton_matrix(gram, rows: Rows, omega: jax.Array, joint: bool) -> jax.Array
     """
     b, na, m = rows.lb.shape
     j, ll = rows.normal.shape[1:3]
+    nz = g.shape[1]
     w_ax = omega[:, : na * m].reshape(b, na, m)
+    eye = jnp.eye(nz, dtype=g.dtype)
     if not joint:
-        k = gram(w_ax.reshape(b * na, m))
-        nz = k.shape[-1]
-        return jnp.eye(nz, dtype=k.dtype) + k.reshape(b, na, nz, nz)
+        return eye + jnp.einsum("bam,mn,mk->bank", w_ax, g, g)
     w_sep = omega[:, na * m :].reshape(b, j, ll)
     nn = jnp.einsum("bjl,bjla,bjlc->bjac", w_sep, rows.normal, rows.normal)  # [B, J, 2, 2]
     diag = w_ax.at[:, 0, :j].add(nn[..., 0, 0]).at[:, 1, :j].add(nn[..., 1, 1])
-    kd = gram(diag.reshape(b * na, m))
-    nz = kd.shape[-1]
-    kaa = jnp.eye(nz, dtype=kd.dtype) + kd.reshape(b, na, nz, nz)  # [B, 2, nz, nz]
-    k01 = gram(nn[..., 0, 1])  # symmetric: the separation rows' cross term
+    kaa = eye + jnp.einsum("bam,mn,mk->bank", diag, g, g)  # [B, 2, nz, nz]
+    gp = g[:j]
+    k01 = jnp.einsum("bj,jn,jk->bnk", nn[..., 0, 1], gp, gp)
     top = jnp.concatenate([kaa[:, 0], k01], -1)
-    bottom = jnp.concatenate([k01, kaa[:, 1]], -1)
+    bottom = jnp.concatenate([jnp.swapaxes(k01, -1, -2), kaa[:, 1]], -1)
     return jnp.concatenate([top, bottom], -2)
 
 
@@ -776,7 +746,6 @@ def _ipm_run(g, rows: Rows, j_half0, state: _IPMState, steps: int, tol: float) -
     vr, has_lo, has_hi = _sides(rows)
     n_sides = jnp.maximum(jnp.sum(has_lo, -1) + jnp.sum(has_hi, -1), 1).astype(state.x.dtype)
     w_max = W_MAX[jnp.dtype(state.x.dtype).name]
-    gram = _gram(g)
 
     def solve_newton(factor, rhs):
         if joint:
@@ -810,7 +779,7 @@ def _ipm_run(g, rows: Rows, j_half0, state: _IPMState, steps: int, tol: float) -
         mu = (jnp.sum(s_l * z_l, -1) + jnp.sum(s_u * z_u, -1)) / n_sides  # [B]
         w_l = jnp.where(has_lo, jnp.minimum(z_l / s_l, w_max), 0.0)
         w_u = jnp.where(has_hi, jnp.minimum(z_u / s_u, w_max), 0.0)
-        k_mat = _newton_matrix(gram, rows, w_l + w_u, joint)
+        k_mat = _newton_matrix(g, rows, w_l + w_u, joint)
         factor = dense.cholesky(k_mat if joint else k_mat.reshape(b * na, nz, nz))
         aff = direction(factor, w_l, w_u, r_d, r_l, r_u, s_l * z_l, s_u * z_u, s_l, s_u)
         _, ds_l, ds_u, dz_l, dz_u = aff
