@@ -367,18 +367,22 @@ class HybridPlanner:
             "time_scale": jnp.full(wp.shape[:1], scale, jnp.float32),
         }
 
-    def _result(self, n: int, front: dict[str, Any], back: dict[str, Any]) -> PlanResult:
-        """A ``PlanResult`` from the front-end's program (``front``) and the back-end's
-        (``back``)."""
+    def _result(self, front: dict[str, Any], single: bool) -> PlanResult:
+        """The ``PlanResult`` of the fields of a ``"plan"`` or ``"smooth"`` program (``front``):
+        the shared back-end program on its waypoints, then the stretching; one scene unbatched
+        if ``single``."""
+        batch, n = front["waypoints"].shape[:2]
         params = self.env_params(n)
-        return PlanResult(
+        res = PlanResult(
             dt=float(params.dt),
             arena_half_size=float(params.arena_half_size),
             safe_distance=float(params.safe_distance),
             goal_radius=float(params.goal_radius),
             **front,
-            **back,
+            **self._program("backend", batch, n)(front["waypoints"]),
         )
+        res = self._retimed(res)
+        return jax.tree.map(lambda x: x[0], res) if single else res
 
     def _retimed(self, res: PlanResult) -> PlanResult:
         """``res`` with every scene that is not feasible planned again on stretched time (the
@@ -462,9 +466,7 @@ class HybridPlanner:
         s, g, single = self._check(starts, goals)
         key = jax.random.PRNGKey(0) if key is None else key
         front = self._program("plan", *s.shape[:2])(jnp.asarray(s), jnp.asarray(g), key)
-        back = self._program("backend", *s.shape[:2])(front["waypoints"])
-        res = self._retimed(self._result(s.shape[1], front, back))
-        return jax.tree.map(lambda x: x[0], res) if single else res
+        return self._result(front, single)
 
     def smooth(self, waypoints: Any, goals: Any = None) -> PlanResult:
         """The back-end alone on waypoints a user already has: ``[N, T+1, 2]`` (one every
@@ -492,6 +494,4 @@ class HybridPlanner:
         front = self._program("smooth", *w.shape[:2])(
             jnp.asarray(w, jnp.float32), jnp.asarray(g, jnp.float32)
         )
-        back = self._program("backend", *w.shape[:2])(front["waypoints"])
-        res = self._retimed(self._result(w.shape[1], front, back))
-        return jax.tree.map(lambda x: x[0], res) if single else res
+        return self._result(front, single)
