@@ -2,6 +2,7 @@
 
     python -m experiments.bench_qp            # batches 1, 64, 256 scenes; episode-length sweep
     python -m experiments.bench_qp --quick    # smoke run
+    python -m experiments.bench_qp --batches 256 --solvers auto --segments   # one part
 
 Run from the repository root (it uses the references of ``tests/qp_reference.py``).
 
@@ -74,7 +75,16 @@ def _accuracy(cq, coeffs: np.ndarray, viol: np.ndarray, j_ref: np.ndarray) -> st
     return f"{np.median(rel):.1e} / {rel.max():.1e} | {viol.max():.1e}"
 
 
-def batches(sizes: list[int], reps: int, c_max: int, box_max: int) -> None:
+SOLVER_LABELS = {
+    "auto": "interior point (auto)",
+    "admm": "ADMM + projection",
+    "boxosqp": "jaxopt BoxOSQP",
+}
+
+
+def batches(
+    sizes: list[int], reps: int, c_max: int, box_max: int, solvers: tuple[str, ...]
+) -> None:
     world = EnvParams()
     pool = _pool(max(sizes))
     st = Static(tuple([DT] * 50), qp.SmoothOptions(), qp.SolverOptions(), qp.WorldModel(), 3)
@@ -106,12 +116,8 @@ def batches(sizes: list[int], reps: int, c_max: int, box_max: int) -> None:
             st, jnp.asarray(c_coeffs, jnp.float32), jnp.asarray(data, jnp.float32),
             jnp.asarray(w[:n_s], jnp.float32)))  # fmt: skip
         rows = []
-        for name, kw in (
-            ("interior point (auto)", {}),
-            ("ADMM + projection", {"solver": "admm"}),
-            ("jaxopt BoxOSQP", {"solver": "boxosqp"}),
-        ):
-            if name.startswith("jaxopt") and b > box_max:
+        for name, kw in ((SOLVER_LABELS[s], {"solver": s}) for s in solvers):
+            if kw["solver"] == "boxosqp" and b > box_max:
                 continue
             fn = lambda w=w, kw=kw: qp.smooth(w, DT, world=world, **kw)  # noqa: E731
             first, sec = _time(fn, reps)
@@ -129,8 +135,9 @@ def batches(sizes: list[int], reps: int, c_max: int, box_max: int) -> None:
                     f"{100 * np.mean(r.solved):.0f} % | {np.median(r.iterations):.0f} / "
                     f"{r.iterations.max()} | {c_acc} |")  # fmt: skip
         print("\n".join(rows), flush=True)
-        ratio = c_ms / float(rows[0].split("|")[3])
-        print(f"scenes {b}: the interior point is {ratio:.1f}x C osqp's time per trajectory")
+        if "auto" in solvers:
+            ratio = c_ms / float(rows[0].split("|")[3])
+            print(f"scenes {b}: the interior point is {ratio:.1f}x C osqp's time per trajectory")
 
 
 def _saturated(steps: int) -> np.ndarray:
@@ -212,18 +219,40 @@ def lengths(segments: list[int], batch: int, reps: int) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="smoke run: batches 1 and 4, 50 segments")
-    ap.add_argument("--batches", type=int, nargs="*", default=None, help="scenes (3 robots each)")
+    ap.add_argument(
+        "--batches",
+        type=int,
+        nargs="*",
+        default=None,
+        help="scenes (3 robots each; default 1 64 256, none given: skip this part)",
+    )
+    ap.add_argument(
+        "--solvers",
+        nargs="+",
+        choices=list(SOLVER_LABELS),
+        default=list(SOLVER_LABELS),
+        help="JAX solvers timed beside C OSQP (the interior point first when given)",
+    )
     ap.add_argument("--c-max", type=int, default=48, help="most problems C OSQP solves per batch")
     ap.add_argument("--boxosqp-max", type=int, default=4, help="largest batch for BoxOSQP")
-    ap.add_argument("--segments", type=int, nargs="*", default=None)
+    ap.add_argument(
+        "--segments",
+        type=int,
+        nargs="*",
+        default=None,
+        help="episode lengths of the sweep (default 50 100 200, none given: skip the sweep)",
+    )
     ap.add_argument("--reps", type=int, default=3)
     args = ap.parse_args()
-    sizes = args.batches or ([1, 4] if args.quick else [1, 64, 256])
+    sizes = ([1, 4] if args.quick else [1, 64, 256]) if args.batches is None else args.batches
+    solvers = tuple(sorted(set(args.solvers), key=list(SOLVER_LABELS).index))
     t0 = time.perf_counter()
-    batches(sizes, 1 if args.quick else args.reps, 6 if args.quick else args.c_max,
-            args.boxosqp_max)  # fmt: skip
-    segs = args.segments or ([50] if args.quick else [50, 100, 200])
-    lengths(segs, 4 if args.quick else 16, 1 if args.quick else args.reps)
+    if sizes:
+        batches(sizes, 1 if args.quick else args.reps, 6 if args.quick else args.c_max,
+                args.boxosqp_max, solvers)  # fmt: skip
+    segs = ([50] if args.quick else [50, 100, 200]) if args.segments is None else args.segments
+    if segs:
+        lengths(segs, 4 if args.quick else 16, 1 if args.quick else args.reps)
     print(f"\ntotal {time.perf_counter() - t0:.0f} s")
 
 
