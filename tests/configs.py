@@ -12,6 +12,10 @@ from masac_jax.algos import make_algorithm
 from masac_jax.buffer import Transition
 from masac_jax.config import TrainConfig
 
+# The tests run at XLA's CPU optimization level 0 (``conftest.py``); the few whose programs run
+# long (learning checks, many re-solves) compile those at the default level with this.
+OPTIMIZED = {"xla_backend_optimization_level": 3}
+
 TINY = TrainConfig(
     num_envs=4,
     total_env_steps=4 * 40 + 64,

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from configs import TINY, allclose, make_batch
+from configs import OPTIMIZED, TINY, allclose, make_batch
 
 from masac_jax.algos import ALGORITHMS, make_algorithm
 from masac_jax.algos.common import make_critics
@@ -209,15 +209,16 @@ def test_learner_learns_two_robot_task_with_interaction(name):
     tr = make_train(cfg)
     hp = cfg.default_hparams()
 
-    @jax.jit
+    @jax.jit(compiler_options=OPTIMIZED)
     def success(ts):
         actor = tr.algorithm.actor_params(ts.algo)
         ctrl = lambda k, obs, s: tr.algorithm.actors.deterministic(actor, obs)
         return evaluate_case(ctrl, TWO_ROBOTS, cfg.env, 200, split="val")
 
-    ts = jax.jit(tr.warmup)(jax.jit(tr.init)(jax.random.PRNGKey(0), hp), hp)
+    ts = jax.jit(tr.init)(jax.random.PRNGKey(0), hp)
+    ts = jax.jit(tr.warmup, compiler_options=OPTIMIZED)(ts, hp)
     before = success(ts)
-    chunk = jax.jit(tr.chunk)
+    chunk = jax.jit(tr.chunk, compiler_options=OPTIMIZED)
     for _ in range(cfg.num_chunks):
         ts, _ = chunk(ts, hp)
     after = success(ts)

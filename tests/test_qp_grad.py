@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from configs import OPTIMIZED
 
 import qp
 from envs import EnvParams
@@ -44,7 +45,7 @@ def _cost_fn(method: str, **opts):
 
 def _central_fd(f, w: jax.Array, eps: float, coords: list[tuple[int, int]]) -> np.ndarray:
     """Central differences of ``f`` at ``w`` along the given ``(waypoint, axis)`` coordinates
-    (``f`` unjitted: ``qp.smooth`` reuses its compiled solve; a jitted ``f`` compiles again)."""
+    (``f`` unjitted reuses ``qp.smooth``'s compiled solve; a jitted ``f`` compiles once more)."""
     out = np.zeros(len(coords))
     for n, idx in enumerate(coords):
         e = jnp.zeros_like(w).at[idx].set(eps)
@@ -112,9 +113,11 @@ def test_float32_corridor_grad_close_to_float64():
 
 
 def _fd_check(cost, w, coords, eps: float = 1e-6) -> float:
-    """Largest gradient error at ``coords`` relative to the largest finite difference."""
-    g = np.asarray(jax.grad(cost)(w))
-    fd = _central_fd(cost, w, eps, coords)
+    """Largest gradient error at ``coords`` relative to the largest finite difference (``cost``
+    and its gradient each compiled once at XLA's default optimization level: the many solves
+    run faster than at the test session's level 0)."""
+    g = np.asarray(jax.jit(jax.grad(cost), compiler_options=OPTIMIZED)(w))
+    fd = _central_fd(jax.jit(cost, compiler_options=OPTIMIZED), w, eps, coords)
     gc = np.array([g[c] for c in coords])
     return float(np.abs(gc - fd).max() / np.abs(fd).max())
 
