@@ -37,6 +37,13 @@ LONG = {
         "a benchmark (about 5 min) that rewrites a committed results file; the planner is tested "
         "in test_planner.py, the table's renderer in test_experiments.py"
     ),
+    "python -m experiments.bench_qp --batches 256 --solvers auto --segments": (
+        "a benchmark (about 4 min, C OSQP on 48 trajectories); the script is run small in "
+        "test_bench_qp_runs_small"
+    ),
+    "python -m experiments.bench_qp --batches --segments 50 100 200": (
+        "a benchmark (about 3 min); the script is run small in test_bench_qp_runs_small"
+    ),
     "python -m experiments.evaluate --runs runs/cpu3 runs/maddpg3 runs/matd33 runs/maac3 "
     "--out docs/results/evaluate": (
         "regenerates the committed results from the four learners' training runs (about 25 "
@@ -124,6 +131,18 @@ def test_readme_commands_run_as_written():
         assert got.returncode == 0, (command, got.stderr[-2000:])
     assert _run([sys.executable, "-m", "experiments.report", "--check"]).returncode == 0
     assert set(commands) <= set(LONG) | set(runs) | set(short)
+
+
+def test_bench_qp_runs_small():
+    """The QP benchmark on one scene and a 20-segment sweep: both tables and the ratio line."""
+    args = ["--quick", "--batches", "1", "--solvers", "auto", "--c-max", "3", "--segments", "20"]
+    got = _run([sys.executable, "-m", "experiments.bench_qp", *args], timeout=300)
+    assert got.returncode == 0, got.stderr[-2000:]
+    assert re.search(r"^\| 1 \| interior point \(auto\) \|", got.stdout, re.M), got.stdout
+    assert "| 1 | C osqp eps 1e-3 (3 traj.) |" in got.stdout
+    assert "scenes 1: the interior point is" in got.stdout
+    assert "ADMM" not in got.stdout and "BoxOSQP" not in got.stdout  # --solvers auto
+    assert re.search(r"^\| 20 \| 38 / 138 \|", got.stdout, re.M), got.stdout
 
 
 def test_readme_python_code_runs_as_written():
