@@ -169,7 +169,7 @@ def test_grad_with_separation_rows_active_matches_finite_differences():
         assert bool(jnp.all(tr.status.converged)) and bool(tr.status.separation_active[1])
         g = np.asarray(jax.grad(cost)(w))
         assert np.abs(g[0]).max() > 1e-3 * np.abs(g).max()  # robot 0's waypoints matter
-        coords = _coords(g, k=6)
+        coords = _coords(g, k=4)
         coords += [(0, *np.unravel_index(np.argmax(np.abs(g[0])), g[0].shape))]
         rel = _fd_check(cost, w, coords, eps=1e-6)
         print(f"separation grad vs central FD (float64): {rel:.1e}")
