@@ -82,9 +82,7 @@ SOLVER_LABELS = {
 }
 
 
-def batches(
-    sizes: list[int], reps: int, c_max: int, box_max: int, solvers: tuple[str, ...]
-) -> None:
+def batches(sizes: list[int], reps: int, c_max: int, box_max: int, solvers: list[str]) -> None:
     world = EnvParams()
     pool = _pool(max(sizes))
     st = Static(tuple([DT] * 50), qp.SmoothOptions(), qp.SolverOptions(), qp.WorldModel(), 3)
@@ -115,19 +113,20 @@ def batches(
         c_viol = np.asarray(qp.corridor.violation(
             st, jnp.asarray(c_coeffs, jnp.float32), jnp.asarray(data, jnp.float32),
             jnp.asarray(w[:n_s], jnp.float32)))  # fmt: skip
-        rows = []
-        for name, kw in ((SOLVER_LABELS[s], {"solver": s}) for s in solvers):
-            if kw["solver"] == "boxosqp" and b > box_max:
+        rows, ms_of = [], {}
+        for solver in solvers:
+            if solver == "boxosqp" and b > box_max:
                 continue
-            fn = lambda w=w, kw=kw: qp.smooth(w, DT, world=world, **kw)  # noqa: E731
+            fn = lambda w=w, s=solver: qp.smooth(w, DT, world=world, solver=s)  # noqa: E731
             first, sec = _time(fn, reps)
             tr = fn()
             st_ = tr.status
-            ms = 1e3 * sec / (3 * b)
+            ms = ms_of[solver] = 1e3 * sec / (3 * b)
             it = np.asarray(st_.iterations)
             acc = _accuracy(cq, np.asarray(tr.coeffs).reshape(-1, 50, 6, 2),
                             np.asarray(st_.max_violation), j_ref)  # fmt: skip
-            rows.append(f"| {b} | {name} | {ms:.2f} | {ms / c_ms:.2f} | {first:.1f} | "
+            rows.append(f"| {b} | {SOLVER_LABELS[solver]} | {ms:.2f} | {ms / c_ms:.2f} | "
+                        f"{first:.1f} | "
                         f"{100 * np.mean(np.asarray(st_.converged)):.0f} % | "
                         f"{np.median(it):.0f} / {it.max()} | {acc} |")  # fmt: skip
         c_acc = _accuracy(cq, c_coeffs, c_viol, j_ref)
@@ -135,8 +134,8 @@ def batches(
                     f"{100 * np.mean(r.solved):.0f} % | {np.median(r.iterations):.0f} / "
                     f"{r.iterations.max()} | {c_acc} |")  # fmt: skip
         print("\n".join(rows), flush=True)
-        if "auto" in solvers:
-            ratio = c_ms / float(rows[0].split("|")[3])
+        if "auto" in ms_of:
+            ratio = c_ms / ms_of["auto"]
             print(f"scenes {b}: the interior point is {ratio:.1f}x C osqp's time per trajectory")
 
 
@@ -231,7 +230,7 @@ def main() -> None:
         nargs="+",
         choices=list(SOLVER_LABELS),
         default=list(SOLVER_LABELS),
-        help="JAX solvers timed beside C OSQP (the interior point first when given)",
+        help="JAX solvers timed beside C OSQP (listed in this order, whatever the order given)",
     )
     ap.add_argument("--c-max", type=int, default=48, help="most problems C OSQP solves per batch")
     ap.add_argument("--boxosqp-max", type=int, default=4, help="largest batch for BoxOSQP")
@@ -245,7 +244,7 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=3)
     args = ap.parse_args()
     sizes = ([1, 4] if args.quick else [1, 64, 256]) if args.batches is None else args.batches
-    solvers = tuple(sorted(set(args.solvers), key=list(SOLVER_LABELS).index))
+    solvers = [s for s in SOLVER_LABELS if s in args.solvers]  # the table's order, once each
     t0 = time.perf_counter()
     if sizes:
         batches(sizes, 1 if args.quick else args.reps, 6 if args.quick else args.c_max,

@@ -112,11 +112,10 @@ def test_float32_corridor_grad_close_to_float64():
     assert rel < 1e-2
 
 
-def _fd_check(cost, w, coords, eps: float = 1e-6) -> float:
-    """Largest gradient error at ``coords`` relative to the largest finite difference (``cost``
-    and its gradient each compiled once at XLA's default optimization level: the many solves
-    run faster than at the test session's level 0)."""
-    g = np.asarray(jax.jit(jax.grad(cost), compiler_options=OPTIMIZED)(w))
+def _fd_check(cost, w, g: np.ndarray, coords, eps: float = 1e-6) -> float:
+    """Largest error of the gradient ``g`` of ``cost`` at ``w`` at ``coords``, relative to the
+    largest finite difference (``cost`` compiled once at XLA's default optimization level: its
+    many solves run faster than at the test session's level 0)."""
     fd = _central_fd(jax.jit(cost, compiler_options=OPTIMIZED), w, eps, coords)
     gc = np.array([g[c] for c in coords])
     return float(np.abs(gc - fd).max() / np.abs(fd).max())
@@ -131,8 +130,8 @@ def test_boxosqp_grad_matches_finite_differences():
         tr = qp.smooth(w, DT, **opts)
         assert bool(tr.status.converged) and _num_active(tr, np.asarray(w)) >= 2
         cost = _cost_fn("min_snap_corridor", **opts)
-        coords = _coords(np.asarray(jax.grad(cost)(w)), k=4)
-        rel = _fd_check(cost, w, coords)
+        g = np.asarray(jax.grad(cost)(w))
+        rel = _fd_check(cost, w, g, _coords(g, k=4))
         print(f"BoxOSQP grad vs central FD (float64): {rel:.1e}")
         assert rel < 1e-3, rel
 
@@ -171,6 +170,6 @@ def test_grad_with_separation_rows_active_matches_finite_differences():
         assert np.abs(g[0]).max() > 1e-3 * np.abs(g).max()  # robot 0's waypoints matter
         coords = _coords(g, k=4)
         coords += [(0, *np.unravel_index(np.argmax(np.abs(g[0])), g[0].shape))]
-        rel = _fd_check(cost, w, coords, eps=1e-6)
+        rel = _fd_check(cost, w, g, coords, eps=1e-6)
         print(f"separation grad vs central FD (float64): {rel:.1e}")
         assert rel < 1e-3, rel
