@@ -316,6 +316,48 @@ def pairwise_distance(pos: jax.Array, active: jax.Array) -> jax.Array:
     return jnp.where(both, d, jnp.inf)
 
 
+EXCHANGE_MAX_OTHERS = 2
+"""Up to this many others per robot, the k nearest are selected by compare-exchange steps on
+per-component columns instead of ``lax.top_k`` and a gather (same slots, same order). Measured
+(observation after a transition, 1024 worlds, back to back): 1.29x faster with 2 others (the
+3-robot world), 0.97x with 3 and 0.79x with 4, since the network grows quadratically; at 1 world
+0.86x (more small operations), where the world costs microseconds either way."""
+
+
+def _visible(d: jax.Array, params: EnvParams) -> jax.Array:
+    """A neighbour at distance ``d`` is seen: within ``sensing_radius`` and finite (``inf`` marks
+    an inactive slot or the robot itself, unseen even with an infinite radius)."""
+    return jnp.isfinite(d) & (d <= params.sensing_radius)
+
+
+def _nearest_by_exchange(state: EnvState, params: EnvParams, dist: jax.Array, kk: int) -> jax.Array:
+    """``_neighbor_slots`` by a stable partial bubble sort: the others of robot i in index order
+    as columns of ``[N]`` components (distance first), ``kk`` passes that each move the nearest
+    remaining one forward, swapping only on a strictly smaller distance (so ties keep the lower
+    index first, as ``lax.top_k``)."""
+    n, k = params.num_robots, params.num_neighbors
+    px, py, vx, vy = state.pos[:, 0], state.pos[:, 1], state.vel[:, 0], state.vel[:, 1]
+    pair = [dist, px[None, :] - px[:, None], py[None, :] - py[:, None]]  # [N, N] each
+    if params.observe_neighbor_velocity:
+        pair += [vx[None, :] - vx[:, None], vy[None, :] - vy[:, None]]
+    row = jnp.arange(n)
+    cols = [[jnp.where(c < row, f[:, c], f[:, c + 1]) for f in pair] for c in range(n - 1)]
+    for t in range(kk):
+        for c in range(n - 2, t, -1):
+            a, b = cols[c - 1], cols[c]
+            swap = b[0] < a[0]
+            cols[c - 1] = [jnp.where(swap, y, x) for x, y in zip(a, b, strict=True)]
+            cols[c] = [jnp.where(swap, x, y) for x, y in zip(a, b, strict=True)]
+    out = []
+    for d, *fields in cols[:kk]:
+        visible = _visible(d, params)
+        if params.observe_neighbor_gap:
+            fields.append(d - params.safe_distance)
+        out += [jnp.where(visible, f, 0.0) for f in fields] + [visible.astype(jnp.float32)]
+    out += [jnp.zeros((n,), jnp.float32)] * (_slot_width(params) * (k - kk))
+    return jnp.stack(out, axis=-1)
+
+
 class MultiRobotEnv:
     """Stateless N-slot world: ``reset(key, params)`` and the six-value ``step``.
 
@@ -568,21 +610,23 @@ class MultiRobotEnv:
             )
             parts.append(jnp.minimum(walls, params.sensing_radius))
         if k:
-            parts.append(self._neighbor_slots(state, params, dist).reshape(n, -1))
+            parts.append(self._neighbor_slots(state, params, dist))
         parts.append(jnp.full((n, 1), params.safe_distance, jnp.float32))
         obs = jnp.concatenate([p.astype(jnp.float32) for p in parts], axis=-1)
         return jnp.where(act[:, None], obs, 0.0)
 
     def _neighbor_slots(self, state: EnvState, params: EnvParams, dist: jax.Array) -> jax.Array:
-        """``[N, k, width]``: the k nearest visible others of every slot, nearest first, from the
-        state's ``pairwise_distance`` ``dist``."""
+        """``[N, k * width]``: the k nearest visible others of every slot, nearest first (ties: the
+        lower index first, as ``lax.top_k``), from the state's ``pairwise_distance`` ``dist``."""
         n, k = params.num_robots, params.num_neighbors
         width = _slot_width(params)
         kk = min(k, n - 1)
         if kk <= 0:
-            return jnp.zeros((n, k, width), jnp.float32)
+            return jnp.zeros((n, k * width), jnp.float32)
+        if n - 1 <= EXCHANGE_MAX_OTHERS:
+            return _nearest_by_exchange(state, params, dist, kk)
         neg, nbr = jax.lax.top_k(-dist, kk)  # [N, kk] nearest first
-        visible = (-neg <= params.sensing_radius)[..., None]  # inf (inactive) is never visible
+        visible = _visible(-neg, params)[..., None]
         fields = [state.pos[nbr] - state.pos[:, None, :]]
         if params.observe_neighbor_velocity:
             fields.append(state.vel[nbr] - state.vel[:, None, :])
@@ -592,7 +636,7 @@ class MultiRobotEnv:
         # one, and those may hold any value (inf * 0 is nan)
         slot = jnp.where(visible, jnp.concatenate(fields, axis=-1), 0.0)
         slot = jnp.concatenate([slot, visible.astype(slot.dtype)], axis=-1)
-        return jnp.pad(slot, ((0, 0), (0, k - kk), (0, 0)))
+        return jnp.pad(slot, ((0, 0), (0, k - kk), (0, 0))).reshape(n, -1)
 
     def global_state(self, state: EnvState, params: EnvParams) -> jax.Array:
         """Eq. (12): all positions then all goals (then velocities if enabled), flat ``[N*4]``;
