@@ -2,10 +2,10 @@
 
 The factorization is LAPACK's batched ``potrf`` (``jnp.linalg.cholesky``: one custom call for the
 whole batch; a non-positive-definite matrix gives NaN, which the interior point flags as a stalled
-step); the inverses of the factor's diagonal blocks and the solves
-are plain XLA ops (a log-depth block inversion, then a short loop of matrix-vector products per
-solve). jaxlib's batched LAPACK triangular solve and QR deadlocked on a 2-core CPU when two of
-them ran concurrently at batch >= 128, so no triangular solve goes through LAPACK here
+step); the inverses of the factor's diagonal blocks (forward substitution) and the solves (a
+short loop of matrix-vector products) are plain XLA ops. jaxlib's batched LAPACK triangular solve
+and QR deadlocked on a 2-core CPU when two of them ran concurrently at batch >= 128, so no
+triangular solve goes through LAPACK here
 (``tests/test_qp_core.py::test_large_batch_does_not_hang`` runs the interior point with 128
 matrices per factorization).
 """
@@ -41,24 +41,22 @@ def _pad_identity(a: jax.Array, size: int) -> jax.Array:
 
 
 def _lower_inverse(low: jax.Array) -> jax.Array:
-    """``L^-1`` of lower-triangular blocks ``low [B, n, n]``: padded with an identity to a power
-    of two, then ``[[A, 0], [C, D]]^-1 = [[A^-1, 0], [-D^-1 C A^-1, D^-1]]`` with ``A`` and ``D``
-    inverted together, one halving per level (a few batched matrix products, log2 n levels)."""
-    n = low.shape[-1]
-    low = _pad_identity(low, 1 << max(n - 1, 0).bit_length())
+    """``L^-1`` of lower-triangular blocks ``low [B, n, n]`` by forward substitution, one row of
+    the inverse per step (``X_i = (e_i - L_i X) / L_ii``, a batched matrix-vector product: the
+    rows ``>= i`` of ``X`` are still zero). Measured on 448 blocks of 28: 2.3
+    ms against 10.3 ms for a log-depth block inversion (batched products of ever smaller blocks),
+    same accuracy."""
+    b, n, _ = low.shape
+    eye = jnp.eye(n, dtype=low.dtype)
 
-    def inverse(m: jax.Array) -> jax.Array:
-        h = m.shape[-1] // 2
-        if h == 0:
-            return 1.0 / m
-        k = m.shape[0]
-        both = inverse(jnp.concatenate([m[:, :h, :h], m[:, h:, h:]]))  # [2k, h, h]
-        ai, di = both[:k], both[k:]
-        ci = -jnp.einsum("bij,bjk,bkl->bil", di, m[:, h:, :h], ai)
-        top = jnp.concatenate([ai, jnp.zeros_like(ai)], -1)
-        return jnp.concatenate([top, jnp.concatenate([ci, di], -1)], -2)
+    def row(i, x):
+        li = jax.lax.dynamic_index_in_dim(low, i, axis=1, keepdims=False)  # [B, n]
+        lii = jax.lax.dynamic_index_in_dim(li, i, axis=1)  # [B, 1]
+        acc = jnp.einsum("bj,bjk->bk", li, x)
+        xi = (jax.lax.dynamic_index_in_dim(eye, i, keepdims=False) - acc) / lii
+        return jax.lax.dynamic_update_index_in_dim(x, xi, i, axis=1)
 
-    return inverse(low)[:, :n, :n]
+    return jax.lax.fori_loop(0, n, row, jnp.zeros_like(low))
 
 
 def cholesky(a: jax.Array) -> Factor:

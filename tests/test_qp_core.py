@@ -392,3 +392,25 @@ def test_large_batch_does_not_hang(team):
         jnp.asarray(w[:128])
     )
     assert bool(jnp.all(jnp.isfinite(g)))
+
+
+@pytest.mark.parametrize("n", [1, 28, 61, 196])
+def test_dense_cholesky_solve_matches_numpy(n):
+    """``qp.dense``: the factor, its diagonal blocks' inverses (padded to whole blocks) and the
+    solve agree with NumPy's float64 solve on well-conditioned SPD batches of any size."""
+    from qp import dense
+
+    rng = np.random.default_rng(n)
+    a = rng.normal(size=(3, n, n))
+    a = a @ np.swapaxes(a, 1, 2) / n + np.eye(n)  # eigenvalues >= 1, as the Newton matrices
+    r = rng.normal(size=(3, n))
+    f = jax.jit(dense.cholesky)(jnp.asarray(a, jnp.float32))
+    x = jax.jit(lambda lo, inv, r: dense.solve(dense.Factor(lo, inv, n), r))(
+        f.lower, f.inv_diag, jnp.asarray(r, jnp.float32)
+    )
+    np.testing.assert_allclose(np.asarray(x), np.linalg.solve(a, r[..., None])[..., 0], atol=1e-4)
+    blocks = np.asarray(f.lower).reshape(3, -1, dense.BLOCK, f.inv_diag.shape[1], dense.BLOCK)
+    for j in range(f.inv_diag.shape[1]):
+        np.testing.assert_allclose(
+            np.asarray(f.inv_diag[:, j]) @ blocks[:, :, :, j][:, j], np.broadcast_to(
+                np.eye(dense.BLOCK), (3, dense.BLOCK, dense.BLOCK)), atol=1e-4)  # fmt: skip
