@@ -316,12 +316,13 @@ def pairwise_distance(pos: jax.Array, active: jax.Array) -> jax.Array:
     return jnp.where(both, d, jnp.inf)
 
 
-EXCHANGE_MAX_OTHERS = 2
+EXCHANGE_MAX_OTHERS = 3
 """Up to this many others per robot, the k nearest are selected by compare-exchange steps on
-per-component columns instead of ``lax.top_k`` and a gather (same slots, same order). Measured
-(observation after a transition, 1024 worlds, back to back): 1.29x faster with 2 others (the
-3-robot world), 0.97x with 3 and 0.79x with 4, since the network grows quadratically; at 1 world
-0.86x (more small operations), where the world costs microseconds either way."""
+per-component columns instead of ``lax.top_k`` and a gather (same slots, same order). Chosen by
+``python -m experiments.bench_env --selection 3 4 5 6 --sizes 1 1024 --reps 4`` (``step_batch``
+with each selection forced, side by side): at 1024 worlds 1.35x faster with 2 others, 1.17x with 3,
+0.83x with 4 and 0.72x with 5 (its compare-exchanges grow quadratically with the others); at 1
+world 0.96x, 0.87x, 0.79x and 0.66x, where a step costs microseconds either way."""
 
 
 def _visible(d: jax.Array, params: EnvParams) -> jax.Array:
@@ -623,6 +624,7 @@ class MultiRobotEnv:
         kk = min(k, n - 1)
         if kk <= 0:
             return jnp.zeros((n, k * width), jnp.float32)
+        dist = jnp.where(jnp.isnan(dist), jnp.inf, dist)  # a NaN robot is never seen, or ranked
         if n - 1 <= EXCHANGE_MAX_OTHERS:
             return _nearest_by_exchange(state, params, dist, kk)
         neg, nbr = jax.lax.top_k(-dist, kk)  # [N, kk] nearest first

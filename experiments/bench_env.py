@@ -25,6 +25,12 @@ repetition is kept, so a load that changes over time hits them alike.
 
     python -m experiments.bench_env             # 1, 64, 1024, 4096 worlds
     python -m experiments.bench_env --quick     # 1 and 1024 worlds, fewer repetitions
+    python -m experiments.bench_env --selection 3 4 5 6   # the k-nearest selections, by team
+
+``--selection`` times ``step_batch`` with each of the world's two k-nearest selections forced
+(``lax.top_k`` and a gather, or the compare-exchange network of ``envs.world``), side by side, for
+full teams of the given sizes in the 2 m arena: the measurement behind
+``envs.world.EXCHANGE_MAX_OTHERS``.
 
 JaxMARL is the benchmark-only extra ``pip install -e '.[bench]'``; without it its column is empty.
 """
@@ -395,6 +401,39 @@ def measure(
     return rows
 
 
+def bench_selection(
+    teams: list[int], sizes: list[int], steps: int, reps: int, min_time: float
+) -> list[dict]:
+    """``step_batch`` env-steps/s with the top_k and the compare-exchange selection forced, per
+    team size and world count (the switch is read when the program is traced)."""
+    from envs import world
+
+    saved, rows = world.EXCHANGE_MAX_OTHERS, []
+    try:
+        for n in teams:
+            params = EnvParams(num_robots=n)
+            for b in sizes:
+                timers = {}
+                for name, others in (("top_k", 0), ("exchange", n - 1)):
+                    world.EXCHANGE_MAX_OTHERS = others
+                    timers[name] = bench_jax(params, b, steps, "step_batch", min_time)[0]
+                best = dict.fromkeys(timers, 0.0)
+                for _ in range(reps):
+                    for name, rep in timers.items():
+                        best[name] = max(best[name], rep())
+                rows.append({"robots": n, "worlds": b, **best})
+    finally:
+        world.EXCHANGE_MAX_OTHERS = saved
+    print("\n| robots | worlds | `step_batch`, top_k | `step_batch`, compare-exchange | ratio |")
+    print("|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(
+            f"| {r['robots']} | {r['worlds']} | {_fmt(r['top_k'])} | {_fmt(r['exchange'])} "
+            f"| {r['exchange'] / r['top_k']:.2f}x |"
+        )
+    return rows
+
+
 def report(rows: list[dict], staggered: bool) -> None:
     print(
         "\n| worlds | `vmap(env.step)` | `env.step_batch` | JaxMARL simple_spread "
@@ -444,10 +483,22 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument(
         "--numpy-loop-max", type=int, default=4096, help="largest world count of the NumPy loop"
     )
+    ap.add_argument(
+        "--selection",
+        type=int,
+        nargs="+",
+        default=None,
+        metavar="ROBOTS",
+        help="instead: step_batch with each k-nearest selection forced, for these team sizes",
+    )
     ap.add_argument("--json", default=None, help="also write the results to this JSON file")
     args = ap.parse_args(argv)
     reps = args.reps or (2 if args.quick else 5)
     sizes = args.sizes or ([1, 1024] if args.quick else [1, 64, 1024, 4096])
+    if args.selection:
+        print(f"machine: {machine()}; scan {args.steps} steps, best of {reps}")
+        rows = bench_selection(args.selection, sizes, args.steps, reps, args.min_time)
+        return {"machine": machine(), "selection": rows, "steps": args.steps}
 
     params = EnvParams()
     print(f"machine: {machine()}")

@@ -46,7 +46,7 @@ def _lower_inverse(low: jax.Array) -> jax.Array:
     rows ``>= i`` of ``X`` are still zero). Measured on 448 blocks of 28: 2.3
     ms against 10.3 ms for a log-depth block inversion (batched products of ever smaller blocks),
     same accuracy."""
-    b, n, _ = low.shape
+    n = low.shape[-1]
     eye = jnp.eye(n, dtype=low.dtype)
 
     def row(i, x):

@@ -145,6 +145,21 @@ def test_bench_qp_runs_small():
     assert re.search(r"^\| 20 \| 38 / 138 \|", got.stdout, re.M), got.stdout
 
 
+def test_bench_env_selection_runs_small(capsys):
+    """``bench_env --selection``: both k-nearest selections timed per team size, its table
+    printed, and the world's switch left as it was."""
+    from envs import world
+    from experiments import bench_env
+
+    saved = world.EXCHANGE_MAX_OTHERS
+    args = ["--selection", "2", "4", "--sizes", "3", "--steps", "3", "--reps", "1"]
+    rows = bench_env.main([*args, "--min-time", "0"])["selection"]
+    assert [(r["robots"], r["worlds"]) for r in rows] == [(2, 3), (4, 3)]
+    assert all(r["top_k"] > 0 and r["exchange"] > 0 for r in rows)
+    assert world.EXCHANGE_MAX_OTHERS == saved
+    assert re.search(r"^\| 4 \| 3 \| .* \| [0-9.]+x \|$", capsys.readouterr().out, re.M)
+
+
 def test_readme_python_code_runs_as_written():
     (code,) = _blocks(README.read_text(), "python")
     got = _run([sys.executable, "-c", code], timeout=600)

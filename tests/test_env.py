@@ -1007,24 +1007,25 @@ def test_neighbor_slots_hand_scene_masks_radius_and_inactive():
     np.testing.assert_allclose(obs[0, obs_layout(p)["goal_rel"]], [0.5, 0.5], atol=1e-6)
 
 
-@pytest.mark.parametrize("n", [2, 3, 4])
+@pytest.mark.parametrize("n", [2, 3, 4, 5])
 def test_neighbor_exchange_selection_equals_top_k_including_ties(n, monkeypatch):
     """The compare-exchange selection (``EXCHANGE_MAX_OTHERS``) gives exactly ``lax.top_k``'s
-    slots: on random worlds with inactive slots, finite and infinite radius, every field set, and
-    on a world of equal distances (ties resolved to the lower index first)."""
+    slots: on random worlds with inactive slots, finite and infinite radius, every field set, on a
+    world of equal distances (ties resolved to the lower index first) and one with a NaN robot."""
     rng = np.random.default_rng(n)
     pos = rng.uniform(-1, 1, (64, n, 2))
     pos[0] = 0.4 * np.stack([np.cos(np.arange(n)), np.sin(np.arange(n))], -1)  # unit circle...
     pos[0, 0] = 0.0  # ... around robot 0: all its others 0.4 m away
+    pos[1, 1] = np.nan  # a NaN robot: never seen, and the others still ranked by distance
     vel = rng.uniform(-0.4, 0.4, (64, n, 2))
     act = rng.uniform(size=(64, n)) < 0.7
-    act[0] = True
+    act[:2] = True
     st = jax.vmap(make_state)(pos, -pos, vel, jnp.zeros(64, jnp.int32), act)
     for p in (
         EnvParams(num_robots=n, num_neighbors=4, sensing_radius=0.9),
         EnvParams(num_robots=n, num_neighbors=1, observe_neighbor_gap=True),
         EnvParams(num_robots=n, num_neighbors=2, observe_neighbor_velocity=False,
-                  sensing_radius=math.inf),
+                  observe_neighbor_gap=True, sensing_radius=math.inf),
     ):  # fmt: skip
         views = lambda p: jax.jit(jax.vmap(ENV.get_obs, (0, None)), static_argnums=1)(st, p)
         monkeypatch.setattr(envs.world, "EXCHANGE_MAX_OTHERS", 0)
@@ -1035,12 +1036,12 @@ def test_neighbor_exchange_selection_equals_top_k_including_ties(n, monkeypatch)
         assert by_top_k[:, :, obs_layout(p)["neighbors"]].any()
 
 
-@pytest.mark.parametrize("n", [3, 4])  # the compare-exchange and the top_k selection
+@pytest.mark.parametrize("n", [3, 5])  # the compare-exchange and the top_k selection
 def test_infinite_radius_never_sees_inactive_slots_or_itself(n):
     """With ``sensing_radius=inf`` a robot sees every active other and nothing else: the slots
     left over (inactive robots, itself) stay masked and zero."""
     p = EnvParams(num_robots=n, num_neighbors=3, sensing_radius=math.inf)
-    pos = [[0, 0], [0.5, 0], [0, 0.5], [0.5, 0.5]][:n]
+    pos = [[0, 0], [0.5, 0], [0, 0.5], [0.5, 0.5], [-0.5, 0]][:n]
     st = make_state(pos, pos, active=[1, 1] + [0] * (n - 2))
     nb = np.asarray(J_OBS(st, p))[:, obs_layout(p)["neighbors"]].reshape(n, 3, 5)
     np.testing.assert_allclose(nb[0, 0], [0.5, 0, 0, 0, 1], atol=1e-6)
