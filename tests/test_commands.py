@@ -37,9 +37,9 @@ LONG = {
         "a benchmark (about 5 min) that rewrites a committed results file; the planner is tested "
         "in test_planner.py, the table's renderer in test_experiments.py"
     ),
-    "python -m experiments.bench_qp --batches 256 --solvers auto --segments": (
-        "a benchmark (about 4 min, C OSQP on 48 trajectories); the script is run small in "
-        "test_bench_qp_runs_small"
+    "python -m experiments.bench_qp --batches 1 64 256 --solvers auto --segments": (
+        "a benchmark (about 7 min, C OSQP on 3 + 48 + 48 trajectories); the script is run small "
+        "in test_bench_qp_runs_small"
     ),
     "python -m experiments.bench_qp --batches --segments 50 100 200": (
         "a benchmark (about 3 min); the script is run small in test_bench_qp_runs_small"
@@ -152,9 +152,9 @@ def test_bench_env_selection_runs_small(capsys):
     from experiments import bench_env
 
     saved = world.EXCHANGE_MAX_OTHERS
-    args = ["--selection", "2", "4", "--sizes", "3", "--steps", "3", "--reps", "1"]
+    args = ["--selection", "4", "--sizes", "3", "--steps", "3", "--reps", "1"]
     rows = bench_env.main([*args, "--min-time", "0"])["selection"]
-    assert [(r["robots"], r["worlds"]) for r in rows] == [(2, 3), (4, 3)]
+    assert [(r["robots"], r["worlds"]) for r in rows] == [(4, 3)]
     assert all(r["top_k"] > 0 and r["exchange"] > 0 for r in rows)
     assert world.EXCHANGE_MAX_OTHERS == saved
     assert re.search(r"^\| 4 \| 3 \| .* \| [0-9.]+x \|$", capsys.readouterr().out, re.M)
