@@ -355,6 +355,16 @@ def _jaxmarl_version() -> str | None:
         return None
 
 
+def _best_of(timers: dict[str, Callable[[], float]], reps: int) -> dict[str, float]:
+    """The best env-steps/s of each contestant over ``reps`` repetitions, timed in turn,
+    repetition by repetition (so a load that changes over time hits them alike)."""
+    best = dict.fromkeys(timers, 0.0)
+    for _ in range(reps):
+        for name, rep in timers.items():
+            best[name] = max(best[name], rep())
+    return best
+
+
 def measure(
     sizes: list[int],
     steps: int,
@@ -381,10 +391,7 @@ def measure(
         timers["numpy_vectorized"] = bench_numpy(params, b, np_steps, True, min_time)
         if b <= numpy_loop_max:
             timers["numpy_loop"] = bench_numpy(params, b, max(2, np_steps // 10), False, min_time)
-        best = dict.fromkeys(timers, 0.0)
-        for _ in range(reps):  # contestants in turn, repetition by repetition
-            for name, rep in timers.items():
-                best[name] = max(best[name], rep())
+        best = _best_of(timers, reps)
         row = {"worlds": b, "compile_s": compile_s}
         for name in (
             "vmap_step",
@@ -417,11 +424,7 @@ def bench_selection(
                 for name, others in (("top_k", 0), ("exchange", n - 1)):
                     world.EXCHANGE_MAX_OTHERS = others
                     timers[name] = bench_jax(params, b, steps, "step_batch", min_time)[0]
-                best = dict.fromkeys(timers, 0.0)
-                for _ in range(reps):
-                    for name, rep in timers.items():
-                        best[name] = max(best[name], rep())
-                rows.append({"robots": n, "worlds": b, **best})
+                rows.append({"robots": n, "worlds": b, **_best_of(timers, reps)})
     finally:
         world.EXCHANGE_MAX_OTHERS = saved
     print("\n| robots | worlds | `step_batch`, top_k | `step_batch`, compare-exchange | ratio |")

@@ -412,5 +412,5 @@ def test_dense_cholesky_solve_matches_numpy(n):
     blocks = np.asarray(f.lower).reshape(3, -1, dense.BLOCK, f.inv_diag.shape[1], dense.BLOCK)
     for j in range(f.inv_diag.shape[1]):
         np.testing.assert_allclose(
-            np.asarray(f.inv_diag[:, j]) @ blocks[:, :, :, j][:, j], np.broadcast_to(
+            np.asarray(f.inv_diag[:, j]) @ blocks[:, j, :, j], np.broadcast_to(
                 np.eye(dense.BLOCK), (3, dense.BLOCK, dense.BLOCK)), atol=1e-4)  # fmt: skip
