@@ -103,6 +103,11 @@ class EnvParams:
     """Eq. (13), case 3 slope on ``d`` = closest centre distance minus ``safe_distance``."""
     progress_scale: float = 1.0
     """Eq. (13), case 4: ``progress_scale * (d_goal(t-1) - d_goal(t))``."""
+    margin_progress: float = 0.0
+    """Weight of case 4's progress term inside the safety margin, in [0, 1]. 0 (paper, Eq. (13)'s
+    cases): the margin term replaces the progress term, so entering the margin also forfeits the
+    progress reward; 1: the margin term is added to it (with ``margin_slope * r_th =
+    -margin_penalty`` the reward is then continuous at the margin's edge)."""
     goal_first: bool = struct.field(pytree_node=False, default=True)
     """Eq. (13)'s case order: the goal reward wins over the collision penalty (paper). ``False``
     puts the collision case first, so a robot parked on its goal still pays for being hit."""
@@ -230,6 +235,7 @@ def validate_params(params: EnvParams) -> None:
         "progress_scale",
     ):
         check(name, np.isfinite, "finite")
+    check("margin_progress", lambda v: (v >= 0) & (v <= 1), "in [0, 1]")
     for name in ("density_min", "density_max"):
         check(name, lambda v: np.isfinite(v) & (v >= 0), ">= 0 and finite")
     names = ("density_min", "density_max", "safe_distance", "arena_half_size")
@@ -547,10 +553,13 @@ class MultiRobotEnv:
         margin = dist.min(axis=1) - params.safe_distance  # [N], +inf without active neighbours
         collide = (margin < 0) & act
         near = (margin >= 0) & (margin < params.r_th)
+        progress = params.progress_scale * (d_goal_old - d_goal)
         shaped = jnp.where(
             near,
-            params.margin_penalty + params.margin_slope * jnp.where(near, margin, 0.0),
-            params.progress_scale * (d_goal_old - d_goal),
+            params.margin_penalty
+            + params.margin_slope * jnp.where(near, margin, 0.0)
+            + params.margin_progress * progress,
+            progress,
         )
         if params.goal_first:
             reward = jnp.where(

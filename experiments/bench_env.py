@@ -156,10 +156,13 @@ class NumpyWorlds:
         reached = d_goal < p.goal_radius
         collide = margin < 0
         near = (margin >= 0) & (margin < p.r_th)
+        progress = p.progress_scale * (d_old - d_goal)
         shaped = np.where(
             near,
-            p.margin_penalty + p.margin_slope * np.where(near, margin, 0.0),
-            p.progress_scale * (d_old - d_goal),
+            p.margin_penalty
+            + p.margin_slope * np.where(near, margin, 0.0)
+            + p.margin_progress * progress,
+            progress,
         )
         if p.goal_first:
             reward = np.where(

@@ -178,7 +178,9 @@ def ref_step(pos, vel, goal, action, active, arena, p: EnvParams) -> dict:
         elif hit:
             case[i], reward[i] = COLLISION, p.collision_penalty
         elif 0 <= d < p.r_th:
-            case[i], reward[i] = MARGIN, p.margin_penalty + p.margin_slope * d
+            case[i] = MARGIN
+            reward[i] = p.margin_penalty + p.margin_slope * d
+            reward[i] += p.margin_progress * p.progress_scale * progress
         else:
             case[i], reward[i] = PROGRESS, p.progress_scale * progress
         ambiguous[i] = abs(d_goal[i] - p.goal_radius) < TOL or abs(d) < TOL or abs(d - p.r_th) < TOL
@@ -776,6 +778,7 @@ def test_dynamics_and_reward_match_numpy_reference():
         margin_penalty=-0.3,
         margin_slope=0.1,
         progress_scale=1.5,
+        margin_progress=0.5,
     )
     pos, goal, active = _scene_reward_cases()
     ref = ref_step(pos, np.zeros((5, 2)), goal, np.zeros((5, 2)), active, 1.1, pc)
@@ -829,6 +832,33 @@ def test_reward_cases_one_by_one():
     vel = [[0.2, 0.0], [-0.2, 0.0]]
     r = rew([[-0.1525, 0.0], [0.1525, 0.0]], far_goal, vel)
     np.testing.assert_allclose(r, [-0.35, -0.35], atol=1e-6)
+
+
+def test_margin_progress_adds_the_progress_term_inside_the_margin():
+    """margin_progress=1: inside the margin the progress reward is kept and the margin term added
+    (0: replaced, Eq. (13)); with margin_slope * r_th = -margin_penalty the reward is continuous at
+    the margin's edge."""
+    zero = jnp.zeros((3, 2))
+    vel = [[0.5, 0.0], [0.0, 0.0]]  # robot 0 moves towards its goal, robot 1 at rest
+    goal = [[0.9, 0.0], [0.0, 0.9]]
+    step = 0.75 * 0.5 * 0.1
+    base = EnvParams(progress_scale=5.0, margin_penalty=-0.5, margin_slope=2.5, r_th=0.2)
+
+    def rew(gap, mp):
+        pos = [[0.0, 0.0], [step - 0.3 - gap, 0.0]]  # robot 1 gap behind robot 0 after the step
+        r = J_STEP_ENV(KEY, _pair(pos, goal, vel), zero, base.replace(margin_progress=mp))[2]
+        return np.asarray(r)
+
+    d = 0.08
+    np.testing.assert_allclose(rew(d, 0.0)[0], -0.5 + 2.5 * d, atol=1e-5)
+    np.testing.assert_allclose(rew(d, 1.0)[0], -0.5 + 2.5 * d + 5.0 * step, atol=1e-5)
+    np.testing.assert_allclose(rew(d, 0.5)[0], -0.5 + 2.5 * d + 2.5 * step, atol=1e-5)
+    np.testing.assert_allclose(rew(d, 1.0)[1], -0.5 + 2.5 * d, atol=1e-5)  # no progress at rest
+    inside, outside = rew(0.2 - 1e-4, 1.0)[0], rew(0.2 + 1e-4, 1.0)[0]
+    np.testing.assert_allclose(inside, outside, atol=1e-3)
+    assert abs(rew(0.2 - 1e-4, 0.0)[0] - outside) > 0.1  # the paper's reading jumps there
+    with pytest.raises(ValueError, match="margin_progress"):
+        ENV.reset(KEY, base.replace(margin_progress=1.5))
 
 
 def test_collision_first_case_order():
