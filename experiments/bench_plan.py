@@ -167,12 +167,19 @@ def _drive_deviation(res: PlanResult, params: EnvParams) -> np.ndarray:
 
 
 def _snap(traj: qp.Trajectory) -> np.ndarray:
+    """The snap cost of every trajectory (``[...]``), each with the Hessian of its own durations
+    (a stretched scene's segments are longer, and its cost falls as ``scale**-7``)."""
     k = traj.durations.shape[-1]
-    cq = build_corridor_qp(tuple(float(d) for d in np.asarray(traj.durations).reshape(-1, k)[0]),
-                           qp.SmoothOptions())  # fmt: skip
+    dur = np.asarray(traj.durations, np.float64).reshape(-1, k)
     c = np.asarray(traj.coeffs, np.float64)
     x = np.moveaxis(c, -1, -3).reshape(c.shape[:-3] + (2, -1))
-    return np.einsum("...ac,cd,...ad->...", x, cq.hessian, x)
+    flat = x.reshape(-1, 2, x.shape[-1])
+    out = np.empty(len(flat))
+    for row in np.unique(dur, axis=0):
+        rows = np.all(dur == row, axis=1)
+        h = build_corridor_qp(tuple(float(d) for d in row), qp.SmoothOptions()).hessian
+        out[rows] = np.einsum("bac,cd,bad->b", flat[rows], h, flat[rows])
+    return out.reshape(x.shape[:-2])
 
 
 def targets(

@@ -448,3 +448,19 @@ def test_plan_speed_refuses_batches_that_do_not_divide_the_scenes():
 
     with pytest.raises(ValueError, match=r"--batches must divide the scene count 4"):
         bench_plan.speed([1, 3], 1, None, pool=4)
+
+
+def test_bench_plan_snap_cost_uses_each_trajectorys_own_durations():
+    """A batch mixing stretched and unstretched scenes: each trajectory's snap cost is the one it
+    has alone, and the same normalized polynomial stretched by 1.1 costs 1.1**-7 as much."""
+    from experiments.bench_plan import _snap
+
+    coeffs = np.random.default_rng(0).normal(size=(1, 4, 6, 2))  # order 5, 4 segments
+    coeffs = np.concatenate([coeffs, coeffs])
+    durations = np.array([[0.1] * 4, [0.11] * 4])
+    both = _snap(qp.Trajectory(coeffs=coeffs, durations=durations, status=None))
+    alone = [_snap(qp.Trajectory(coeffs=coeffs[i:i + 1], durations=durations[i:i + 1],
+                                 status=None))[0] for i in range(2)]  # fmt: skip
+    np.testing.assert_allclose(both, alone, rtol=1e-12)
+    np.testing.assert_allclose(both[1] / both[0], 1.1**-7, rtol=1e-9)
+    assert both[0] > 0
