@@ -342,6 +342,7 @@ PRESETS: dict[str, TrainConfig] = {
             progress_scale=5.0,
             margin_penalty=-0.5,
             margin_slope=2.5,
+            margin_progress=1.0,
             collision_penalty=-5.0,
             goal_first=False,
             observe_neighbor_gap=True,

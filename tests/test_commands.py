@@ -44,9 +44,8 @@ LONG = {
     "python -m experiments.bench_qp --batches --segments 50 100 200": (
         "a benchmark (about 3 min); the script is run small in test_bench_qp_runs_small"
     ),
-    "python -m experiments.evaluate --runs runs/cpu3 runs/maddpg3 runs/matd33 runs/maac3 "
-    "--out docs/results/evaluate": (
-        "regenerates the committed results from the four learners' training runs (about 25 "
+    "python -m experiments.evaluate --runs runs/cpu3mp --out docs/results/evaluate": (
+        "regenerates the committed results from the shipped MASAC's training run (about 15 "
         "min); the quick evaluation is tested in test_experiments.py"
     ),
 }
