@@ -43,7 +43,7 @@ from masac_jax.baselines.orca import world_config
 from masac_jax.evaluate import EVAL_SEED
 from masac_jax.planner import HybridPlanner, PlanResult
 from masac_jax.policy import load_pretrained
-from qp.corridor import build_corridor_qp
+from qp.poly import snap_gram
 
 SEED = 424_242
 """Root key of the held-out scenes (disjoint from ``EVAL_SEED`` and the training keys)."""
@@ -167,19 +167,12 @@ def _drive_deviation(res: PlanResult, params: EnvParams) -> np.ndarray:
 
 
 def _snap(traj: qp.Trajectory) -> np.ndarray:
-    """The snap cost of every trajectory (``[...]``), each with the Hessian of its own durations
-    (a stretched scene's segments are longer, and its cost falls as ``scale**-7``)."""
-    k = traj.durations.shape[-1]
-    dur = np.asarray(traj.durations, np.float64).reshape(-1, k)
-    c = np.asarray(traj.coeffs, np.float64)
-    x = np.moveaxis(c, -1, -3).reshape(c.shape[:-3] + (2, -1))
-    flat = x.reshape(-1, 2, x.shape[-1])
-    out = np.empty(len(flat))
-    for row in np.unique(dur, axis=0):
-        rows = np.all(dur == row, axis=1)
-        h = build_corridor_qp(tuple(float(d) for d in row), qp.SmoothOptions()).hessian
-        out[rows] = np.einsum("bac,cd,bad->b", flat[rows], h, flat[rows])
-    return out.reshape(x.shape[:-2])
+    """The snap cost of every trajectory (``[...]``): segment ``k`` of each axis contributes
+    ``T_k^-7 c^T H c`` (``qp.poly.snap_gram``, Eq. (17)) with its own duration ``T_k``, so a
+    stretched scene's cost falls as ``scale**-7``."""
+    c = np.asarray(traj.coeffs, np.float64)  # [..., K, n+1, 2]
+    per_segment = np.einsum("...kia,ij,...kja->...k", c, snap_gram(traj.order), c)
+    return np.sum(per_segment * np.asarray(traj.durations, np.float64) ** -7.0, axis=-1)
 
 
 def targets(
