@@ -244,7 +244,7 @@ def targets(
         "scenes_infeasible_on_timing": int(np.sum(scale > 1) + np.sum(~np.asarray(scene.feasible))),
     }
     if figure:
-        _separation_figure(front, idx, keep, r_paper, r_new, safe, figure)
+        out["figure"] = _separation_figure(front, idx, keep, r_paper, r_new, safe, figure)
     r_nosep = no_sep.plan(starts, goals)
     # the snap cost is compared on the front-end's timing only (a stretched plan is cheaper)
     j_new = _snap(r_new.trajectory)
@@ -271,7 +271,12 @@ def targets(
     return out
 
 
-def _separation_figure(front, idx, keep, r_paper, r_new, safe: float, path: str) -> None:
+def _separation_figure(
+    front, idx, keep, r_paper, r_new, safe: float, path: str
+) -> dict[str, float | int | str] | None:
+    """Draws the scene where the paper's QP comes closest below ``safe`` while ours keeps it;
+    returns its index among the planned scenes and its closest approaches (waypoints, the paper's
+    plan, ours), or ``None`` when there is no such scene."""
     import jax
 
     from masac_jax.plotting import plot_backends
@@ -280,7 +285,7 @@ def _separation_figure(front, idx, keep, r_paper, r_new, safe: float, path: str)
     lost = keep & (paper_d < safe) & (np.asarray(r_new.min_distance_smooth) >= safe)
     if not lost.any():
         print(f"no scene where the paper's QP loses {safe} m and ours keeps it: no figure")
-        return
+        return None
     b = int(np.flatnonzero(lost)[np.argmin(paper_d[lost])])
     wp = jax.tree.map(lambda x: x[idx], front.to_numpy())
     plot_backends(
@@ -294,6 +299,13 @@ def _separation_figure(front, idx, keep, r_paper, r_new, safe: float, path: str)
         safe_distance=safe,
     )
     print(f"wrote {path}: scene {b}, paper's QP {paper_d[b]:.3f} m")
+    return {
+        "path": path,
+        "scene": b,
+        "waypoints_min_distance": float(np.asarray(front.min_distance_waypoints)[idx][b]),
+        "paper_min_distance": float(paper_d[b]),
+        "ours_min_distance": float(np.asarray(r_new.min_distance_smooth)[b]),
+    }
 
 
 def _write(path: str, solver: str | None, seconds: float, **results) -> None:

@@ -44,7 +44,7 @@ LONG = {
     "python -m experiments.bench_qp --batches --segments 50 100 200": (
         "a benchmark (about 3 min); the script is run small in test_bench_qp_runs_small"
     ),
-    "python -m experiments.evaluate --runs runs/cpu3mp --out docs/results/evaluate": (
+    "python -m experiments.evaluate --runs runs/s12x3 --out docs/results/evaluate": (
         "regenerates the committed results from the shipped MASAC's training run (about 9 "
         "min); the quick evaluation is tested in test_experiments.py"
     ),
@@ -253,3 +253,20 @@ def test_lazy_package_exports_resolve():
     assert set(masac_jax.__all__) <= set(dir(masac_jax))
     with pytest.raises(AttributeError, match="has no attribute 'nope'"):
         masac_jax.nope  # noqa: B018
+
+
+def test_backend_figure_sentence_matches_targets_json():
+    """docs/backend.md's closest approaches of the separation figure's scene are the ``figure``
+    entry that ``bench_plan --targets --figure`` wrote into targets.json (to the printed mm)."""
+    fig = json.loads((ROOT / "docs/results/backend/targets.json").read_text())["sizes"][0]
+    fig = fig["figure"]
+    text = (ROOT / "docs/backend.md").read_text()
+    m = re.search(
+        r"the waypoints keep (\d\.\d{3}) m; the paper's\s+QP passes at (\d\.\d{3}) m; with the "
+        r"world's and the separation rows the closest approach is (\d\.\d{3}) m",
+        text,
+    )
+    assert m, "the figure sentence of docs/backend.md is missing"
+    want = [fig[k] for k in ("waypoints_min_distance", "paper_min_distance", "ours_min_distance")]
+    assert [float(g) for g in m.groups()] == [round(w, 3) for w in want]
+    assert fig["paper_min_distance"] < 0.3 <= fig["ours_min_distance"]
