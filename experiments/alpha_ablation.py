@@ -32,14 +32,14 @@
 #
 # and tabulates the best and the final validation success per initial alpha, then evaluates
 # every member on test scenes (disjoint from the validation ones) at the checkpoint chosen on
-# validation. The budget is the `cpu` preset's before `margin_progress=1`: 300k world-steps per
-# run, 8 runs in one program.
+# validation. The budget is the `cpu` preset's before `margin_progress=1` and its 12 slots:
+# 300k world-steps per run, 8 runs in one program.
 #
 # Parameters (papermill convention, next cell): `run_dir` is the run to read. The committed
 # outputs come from
 #
-#     python -m experiments.train --preset cpu --env.margin-progress 0 --seeds 2 \
-#         --alpha-inits 0.01 0.05 0.1 0.2 \
+#     python -m experiments.train --preset cpu --env.margin-progress 0 --env.num-robots 6 \
+#         --eval-cases random3 random6 --seeds 2 --alpha-inits 0.01 0.05 0.1 0.2 \
 #         --total-env-steps 300000 --eval-episodes 100 --out runs/alpha_ablation
 #     jupyter execute --inplace experiments/alpha_ablation.ipynb
 #

@@ -334,7 +334,7 @@ PRESETS: dict[str, TrainConfig] = {
     # on a 2-core laptop CPU (see docs/training.md for the measurements behind each choice).
     "cpu": TrainConfig(
         env=EnvParams(
-            num_robots=6,
+            num_robots=12,
             min_team_size=2,
             density_min=0.75,
             density_max=1.75,
@@ -363,6 +363,7 @@ PRESETS: dict[str, TrainConfig] = {
         lr_actor=3e-4,
         lr_critic=1e-3,
         gamma=0.95,
+        eval_cases=("random3", "random6", "random12"),
         eval_every_chunks=8,
     ),
     # Table II of the paper, exactly; the paper's reward and its Eq. (11) observation (index
