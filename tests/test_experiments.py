@@ -464,3 +464,26 @@ def test_bench_plan_snap_cost_uses_each_trajectorys_own_durations():
     np.testing.assert_allclose(both, alone, rtol=1e-12)
     np.testing.assert_allclose(both[1] / both[0], 1.1**-7, rtol=1e-9)
     assert both[0] > 0
+
+
+def test_compare_validation_scores_every_seed_and_their_mean(run_dir, tmp_path):
+    from experiments import compare_validation
+
+    out = tmp_path / "v.json"
+    args = [str(run_dir), "--out", str(out), "--cases", "random3=3", "crossing=2"]
+    doc = compare_validation.main(args)
+    assert json.loads(out.read_text()) == doc
+    assert doc["command"] == "python -m experiments.compare_validation " + " ".join(args)
+    seeds = [v for k, v in doc["policies"].items() if k.startswith(f"{run_dir} seed")]
+    assert len(seeds) == 2 and all(set(r) == {"random3", "crossing"} for r in seeds)
+    assert all(0.0 <= x <= 1.0 for r in seeds for pair in r.values() for x in pair)
+    (mean,) = doc["means"].values()
+    for case in ("random3", "crossing"):
+        want = [round(float(np.mean([r[case][i] for r in seeds])), 3) for i in (0, 1)]
+        assert mean[case] == want
+    with pytest.raises(ValueError, match="--cases takes NAME=EPISODES"):
+        compare_validation.parse_cases(["random5=3"])
+    with pytest.raises(ValueError, match="--cases takes NAME=EPISODES"):
+        compare_validation.parse_cases(["random3=0"])
+    with pytest.raises(ValueError, match=r"run_dirs: .* \(no config.json\)"):
+        compare_validation.main([str(tmp_path), "--out", str(out)])

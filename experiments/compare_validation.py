@@ -1,0 +1,119 @@
+"""Compares training runs on validation scenes: each seed at the checkpoint chosen on validation.
+
+    python -m experiments.compare_validation RUN_DIR [RUN_DIR ...] --out FILE.json
+    python -m experiments.compare_validation runs/a runs/b --out v.json --cases random3=500
+
+For every run, the kept checkpoint ``export_policy.select_on_validation`` picks (the best mean
+validation score over seeds) and every seed's deterministic policy there, evaluated on
+validation scenes (``split="val"``, the key checkpoints are chosen on, disjoint from the test
+scenes reports use) of each case (``masac_jax.evaluate.CASES``; default ``DEFAULT_CASES``).
+Writes success and collision-episode share per seed, their means per run, and the command. This
+is how the one-seed design variants of ``docs/training.md`` are compared with the shipped run
+before any of them is evaluated on the test scenes.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from experiments._cli import command, parser
+from experiments.export_policy import select_on_validation
+from masac_jax.evaluate import CASES, evaluate_case
+from masac_jax.policy import load_policies
+
+DEFAULT_CASES = {
+    "random3": 500,
+    "random6": 200,
+    "random12": 100,
+    "one_sided6": 50,
+    "bilateral12": 50,
+}
+"""Validation episodes per case: random scenes of 3, 6 and 12 robots, jittered fixed scenes."""
+
+
+def parse_cases(items: list[str] | None) -> dict[str, int]:
+    """``NAME=EPISODES`` pairs as a dict; ``ValueError`` naming ``--cases`` on bad input."""
+    if not items:
+        return dict(DEFAULT_CASES)
+    out = {}
+    for item in items:
+        name, _, n = item.partition("=")
+        if name not in CASES or not n.isdigit() or int(n) < 1:
+            raise ValueError(
+                f"--cases takes NAME=EPISODES with NAME one of {sorted(CASES)} and EPISODES >= 1, "
+                f"got {item!r}"
+            )
+        out[name] = int(n)
+    return out
+
+
+def compare(run_dirs: list[Path], cases: dict[str, int]) -> dict:
+    """``{"policies": {label: {case: [success, collision_episode]}}, "means": {...}}`` for
+    every seed of every run at its validation-chosen checkpoint (3 decimals)."""
+    policies, means = {}, {}
+    for run in run_dirs:
+        step, _ = select_on_validation(run)
+        rows = []
+        for seed, pol in enumerate(load_policies(run, step)):
+            row = {}
+            for name, n in cases.items():
+                base = pol.env_params(CASES[name].num_robots)
+                m = jax.jit(
+                    lambda c=name, b=base, n=n, p=pol: evaluate_case(p.controller, c, b, n, "val")
+                )()
+                row[name] = [round(float(m["success"]), 3), round(float(m["collision_episode"]), 3)]
+            policies[f"{run} seed {seed}, checkpoint chunk {step}"] = row
+            rows.append(row)
+            print(f"{run} seed {seed} @ {step}: {row}", flush=True)
+        means[f"{run}, mean over {len(rows)} seeds"] = {
+            c: [round(float(np.mean([r[c][i] for r in rows])), 3) for i in (0, 1)] for c in cases
+        }
+    return {"policies": policies, "means": means}
+
+
+def _parser():
+    ap = parser("compare_validation", __doc__)
+    ap.add_argument("run_dirs", type=Path, nargs="+", help="training run directories")
+    ap.add_argument("--out", type=Path, required=True, help="the JSON file to write (required)")
+    ap.add_argument(
+        "--cases",
+        nargs="+",
+        default=None,
+        metavar="NAME=EPISODES",
+        help=f"validation episodes per case (default: {DEFAULT_CASES})",
+    )
+    return ap
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = _parser().parse_args(argv)
+    cases = parse_cases(args.cases)
+    for run in args.run_dirs:
+        if not (run / "config.json").exists():
+            raise ValueError(f"run_dirs: {run} is not a training run directory (no config.json)")
+    doc = {
+        "what": "success and collision-episode share on validation scenes "
+        "(masac_jax.evaluate.evaluate_case, split='val'), episodes per case: "
+        + ", ".join(f"{c} {n}" for c, n in cases.items())
+        + "; each seed at the checkpoint experiments.export_policy chose on the run's eval.csv",
+        "command": " ".join(
+            ["python -m experiments.compare_validation", *(sys.argv[1:] if argv is None else argv)]
+        ),
+        **compare(args.run_dirs, cases),
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(doc, indent=1) + "\n")
+    print(f"wrote {args.out}")
+    return doc
+
+
+cli = command(main)
+
+
+if __name__ == "__main__":
+    cli()
