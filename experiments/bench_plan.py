@@ -282,7 +282,8 @@ def _separation_figure(
     from masac_jax.plotting import plot_backends
 
     paper_d = np.asarray(r_paper.min_distance_smooth)
-    lost = keep & (paper_d < safe) & (np.asarray(r_new.min_distance_smooth) >= safe)
+    new_d = np.asarray(r_new.min_distance_smooth)
+    lost = keep & (paper_d < safe) & (new_d >= safe)
     if not lost.any():
         print(f"no scene where the paper's QP loses {safe} m and ours keeps it: no figure")
         return None
@@ -304,7 +305,7 @@ def _separation_figure(
         "scene": b,
         "waypoints_min_distance": float(np.asarray(front.min_distance_waypoints)[idx][b]),
         "paper_min_distance": float(paper_d[b]),
-        "ours_min_distance": float(np.asarray(r_new.min_distance_smooth)[b]),
+        "ours_min_distance": float(new_d[b]),
     }
 
 

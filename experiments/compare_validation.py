@@ -18,12 +18,11 @@ import json
 import sys
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from experiments._cli import command, parser
-from experiments.export_policy import select_on_validation
-from masac_jax.evaluate import CASES, evaluate_case
+from experiments.export_policy import case_metrics, select_on_validation
+from masac_jax.evaluate import CASES
 from masac_jax.policy import load_policies
 
 DEFAULT_CASES = {
@@ -62,11 +61,8 @@ def compare(run_dirs: list[Path], cases: dict[str, int]) -> dict:
         for seed, pol in enumerate(load_policies(run, step)):
             row = {}
             for name, n in cases.items():
-                base = pol.env_params(CASES[name].num_robots)
-                m = jax.jit(
-                    lambda c=name, b=base, n=n, p=pol: evaluate_case(p.controller, c, b, n, "val")
-                )()
-                row[name] = [round(float(m["success"]), 3), round(float(m["collision_episode"]), 3)]
+                m = case_metrics(pol, name, n, "val")
+                row[name] = [round(m["success"], 3), round(m["collision_episode"], 3)]
             policies[f"{run} seed {seed}, checkpoint chunk {step}"] = row
             rows.append(row)
             print(f"{run} seed {seed} @ {step}: {row}", flush=True)

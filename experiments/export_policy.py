@@ -29,16 +29,20 @@ REPORT_CASES = ("random3", "random6", "random12", "crossing", "one_sided6", "bil
 """The cases of ``eval.json`` (``masac_jax.evaluate.CASES``)."""
 
 
+def case_metrics(policy: Policy, name: str, episodes: int, split: str) -> dict[str, float]:
+    """Table III metrics of ``policy``'s deterministic actions on ``episodes`` scenes of case
+    ``name`` (``masac_jax.evaluate.CASES``) from the ``split`` key, in the policy's own world."""
+    base = policy.env_params(CASES[name].num_robots)
+    m = jax.jit(lambda: evaluate_case(policy.controller, name, base, episodes, split))()
+    return {k: float(v) for k, v in m.items()}
+
+
 def policy_report(policy: Policy, episodes: int = 100, split: str = "test") -> dict:
     """Table III metrics of ``policy`` on ``episodes`` scenes of each of ``REPORT_CASES``."""
     out = {}
     for name in REPORT_CASES:
         case = CASES[name]
-        base = policy.env_params(case.num_robots)
-        m = jax.jit(
-            lambda c=name, b=base: evaluate_case(policy.controller, c, b, episodes, split)
-        )()
-        out[name] = {k: float(v) for k, v in m.items()}
+        out[name] = case_metrics(policy, name, episodes, split)
         out[name].update(
             episodes=episodes,
             split=split,
