@@ -43,6 +43,7 @@ __all__ = [
     "main",
     "render_document",
     "plan_speed_md",
+    "validation_md",
     "stale_tables",
     "tables_markdown",
 ]
@@ -62,6 +63,10 @@ SOURCES = {
     "ablation": ROOT / "experiments" / "alpha_ablation.ipynb",
     "backend": ROOT / "docs" / "results" / "backend" / "targets.json",
     "plan_speed": ROOT / "docs" / "results" / "backend" / "speed.json",
+    **{
+        f"val_{path.stem.removesuffix('_val')}": path
+        for path in sorted((ROOT / "docs" / "results" / "training").glob("*_val.json"))
+    },
 }
 """The committed results files, by name (a learned baseline's is absent until one is shipped)."""
 DOCUMENTS = (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")))
@@ -467,6 +472,22 @@ def plan_speed_md(res: dict[str, Any]) -> str:
     )
 
 
+def validation_md(res: dict[str, Any]) -> str:
+    """Validation success / collision-episode share per case, mean over each run's seeds at its
+    validation-chosen checkpoint (``experiments.compare_validation --out``), and its command."""
+    means = res["means"]
+    cases = list(next(iter(means.values())))
+    lines = [
+        "| run | " + " | ".join(cases) + " |",
+        "|---|" + "---|" * len(cases),
+    ]
+    for run, per_case in means.items():
+        name, _, rest = run.partition(", ")
+        cells = [f"{per_case[c][0]:.3f} / {100 * per_case[c][1]:.1f} %" for c in cases]
+        lines.append(f"| `{name}`, {rest} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + f"\n\n`{res['command']}`"
+
+
 TABLES: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
     "table3": ("evaluate", table3_md),
     "seeds": ("evaluate", seeds_md),
@@ -485,6 +506,7 @@ TABLES: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
     "backend_targets": ("backend", backend_targets_md),
     "backend_status": ("backend", backend_status_md),
     "plan_speed": ("plan_speed", plan_speed_md),
+    **{name: (name, validation_md) for name in SOURCES if name.startswith("val_")},
 }
 """The tables a document can mark: the results file (``SOURCES``) and the renderer of each."""
 

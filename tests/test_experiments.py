@@ -481,6 +481,15 @@ def test_compare_validation_scores_every_seed_and_their_mean(run_dir, tmp_path):
     for case in ("random3", "crossing"):
         want = [round(float(np.mean([r[case][i] for r in seeds])), 3) for i in (0, 1)]
         assert mean[case] == want
+    # the documents' validation tables render this file: one row per run, its means per case
+    from experiments.report import SOURCES, TABLES, validation_md
+
+    table = validation_md(doc).splitlines()
+    assert table[0] == "| run | random3 | crossing |"
+    s, c = mean["random3"]
+    assert table[2].startswith(f"| `{run_dir}`, mean over 2 seeds | {s:.3f} / {100 * c:.1f} % |")
+    assert table[-1] == f"`{doc['command']}`"
+    assert {"val_s12x3", "val_k6x3"} <= set(SOURCES) and TABLES["val_k6x3"][1] is validation_md
     with pytest.raises(ValueError, match="--cases takes NAME=EPISODES"):
         compare_validation.parse_cases(["random5=3"])
     with pytest.raises(ValueError, match="--cases takes NAME=EPISODES"):
