@@ -125,6 +125,11 @@ class TrainConfig:
     """Lower clip of the actor's log standard deviation."""
     log_std_max: float = 2.0
     """Upper clip of the actor's log standard deviation."""
+    action_range: float = 1.0
+    """MASAC's actions are ``clip(action_range * tanh(u), -1, 1)`` (our addition; 1 is Eq. (10),
+    where the world's bound is reached only as the mean goes to infinity, so a deterministic
+    policy cruises below the world's top speed); the log-probability is that of the action before
+    the clip. ``>= 1``; other learners need 1."""
     alpha_init: float = 0.01
     """Default of ``HParams.alpha_init`` (paper: 0.01)."""
     lr_actor: float = 1e-3
@@ -269,6 +274,15 @@ class TrainConfig:
             raise ValueError(
                 f"TrainConfig.critic={self.critic!r} reads a fixed-size global state; with a "
                 f"team-size range ({lo}..{hi}) use one of {LOCAL_CRITICS}"
+            )
+        if not (self.action_range >= 1 and math.isfinite(self.action_range)):
+            raise ValueError(
+                f"TrainConfig.action_range must be a finite number >= 1, got {self.action_range!r}"
+            )
+        if self.algorithm != "masac" and self.action_range != 1:
+            raise ValueError(
+                f"TrainConfig.action_range must be 1 for algorithm={self.algorithm!r} "
+                f"(only MASAC's actors widen their range), got {self.action_range!r}"
             )
         if self.algorithm == "maac" and self.critic != "attention":
             raise ValueError("TrainConfig.critic must be 'attention' for algorithm='maac'")

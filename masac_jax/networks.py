@@ -24,6 +24,7 @@ MADDPG and MAAC; the team critic repeats its value for every robot).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any, NamedTuple
 
@@ -104,6 +105,11 @@ class Actors:
 
     ``params`` leaves have a leading actor axis ``[A, ...]``: ``A = 1`` when shared, otherwise one
     per robot slot; robot ``i`` runs actor ``i mod A`` on its own observation.
+
+    ``action_range`` (Gaussian actors; our addition, 1 is Eq. (10)): actions are
+    ``clip(action_range * tanh(u), -1, 1)``, so the world's bound is reached at a finite mean
+    instead of only as ``mu -> inf``; the log-probability is that of ``action_range * tanh(u)``
+    before the clip (``tanh``'s density minus ``2 log action_range``).
     """
 
     def __init__(
@@ -113,6 +119,7 @@ class Actors:
         num_actors: int,
         log_std_min: float = -5.0,
         log_std_max: float = 2.0,
+        action_range: float = 1.0,
     ):
         if kind not in ("gaussian", "deterministic"):
             raise ValueError(f"actor kind must be 'gaussian' or 'deterministic', got {kind!r}")
@@ -120,6 +127,11 @@ class Actors:
         self.hidden = tuple(int(w) for w in hidden)
         self.num_actors = int(num_actors)
         self.log_std_min, self.log_std_max = float(log_std_min), float(log_std_max)
+        self.action_range = float(action_range)
+        if not (self.action_range >= 1.0 and math.isfinite(self.action_range)):
+            raise ValueError(f"action_range must be a finite number >= 1, got {action_range!r}")
+        if kind != "gaussian" and self.action_range != 1.0:
+            raise ValueError("action_range other than 1 is defined for Gaussian actors only")
         self.net = (
             GaussianHead(self.hidden, self.log_std_min, self.log_std_max)
             if kind == "gaussian"
@@ -144,12 +156,21 @@ class Actors:
     def sample(self, params: Any, obs: jax.Array, key: jax.Array) -> tuple[jax.Array, jax.Array]:
         """Gaussian actors: reparameterized actions ``[..., N, 2]`` and log-probs ``[..., N]``."""
         mean, log_std = self.apply(params, obs)
-        return squashed_gaussian(mean, log_std).sample_and_log_prob(seed=key)
+        a, logp = squashed_gaussian(mean, log_std).sample_and_log_prob(seed=key)
+        if self.action_range == 1.0:
+            return a, logp
+        widened = jnp.clip(self.action_range * a, -1.0, 1.0)
+        return widened, logp - a.shape[-1] * math.log(self.action_range)
 
     def deterministic(self, params: Any, obs: jax.Array) -> jax.Array:
-        """The evaluation action ``tanh(mean)`` (Gaussian) or ``tanh(mu)`` (deterministic)."""
+        """The evaluation action ``tanh(mean)`` (Gaussian, times ``action_range`` and clipped
+        to the bound) or ``tanh(mu)`` (deterministic)."""
         out = self.apply(params, obs)
-        return jnp.tanh(out[0] if self.kind == "gaussian" else out)
+        if self.kind != "gaussian":
+            return jnp.tanh(out)
+        if self.action_range == 1.0:
+            return jnp.tanh(out[0])
+        return jnp.clip(self.action_range * jnp.tanh(out[0]), -1.0, 1.0)
 
 
 # ----------------------------------------------------------------------------- critics

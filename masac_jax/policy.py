@@ -85,8 +85,9 @@ def _unflatten(flat: dict[str, np.ndarray]) -> dict:
 class Policy:
     """``act(obs, key=None)`` maps ``[..., n_robots, obs_dim]`` to ``[..., n_robots, 2]``.
 
-    Deterministic (``tanh`` of the mean, Eq. (10) with eps = 0, or of a deterministic actor's
-    output) when ``key`` is None; sampled otherwise (tanh-Gaussian actors only).
+    Deterministic (``tanh`` of the mean, Eq. (10) with eps = 0, times ``action_range`` and
+    clipped to the bound, or of a deterministic actor's output) when ``key`` is None; sampled
+    otherwise (tanh-Gaussian actors only).
     ``env_fields`` are the EnvParams observation and dynamics fields the policy was trained with.
     """
 
@@ -99,10 +100,11 @@ class Policy:
         log_std_min: float = -5.0,
         log_std_max: float = 2.0,
         info: dict[str, Any] | None = None,
+        action_range: float = 1.0,
     ):
         self.actor_params = jax.tree.map(jnp.asarray, actor_params)  # leaves [A, ...]
         num_actors = int(jax.tree.leaves(self.actor_params)[0].shape[0])
-        self.actors = Actors(kind, actor_hidden, num_actors, log_std_min, log_std_max)
+        self.actors = Actors(kind, actor_hidden, num_actors, log_std_min, log_std_max, action_range)
         self.kind = kind
         self.actor_hidden = self.actors.hidden
         self.num_actors = num_actors
@@ -179,6 +181,7 @@ class Policy:
             "env_fields": self.env_fields,
             "log_std_min": self.actors.log_std_min,
             "log_std_max": self.actors.log_std_max,
+            "action_range": self.actors.action_range,
             "num_actors": self.num_actors,
             "obs_dim": self.obs_dim,
             "info": self.info,
@@ -210,7 +213,10 @@ class Policy:
                 params = _unflatten({k: f[k] for k in f.files})
         except Exception as err:  # zipfile/pickle/OS errors of a truncated or corrupt file
             raise ValueError(f"{params_path} is corrupt or truncated: {err!r}") from None
-        policy = cls(params, hidden, fields, kind, *std, info=meta.get("info"))
+        widen = meta.get("action_range", 1.0)  # absent in policies saved before it existed
+        if not isinstance(widen, (int, float)) or isinstance(widen, bool):
+            raise ValueError(f"{meta_path}: action_range must be a number, got {widen!r}")
+        policy = cls(params, hidden, fields, kind, *std, info=meta.get("info"), action_range=widen)
         if "obs_dim" in meta and meta["obs_dim"] != policy.obs_dim:
             raise ValueError(
                 f"{meta_path}: obs_dim {meta['obs_dim']} does not match its fields "
@@ -231,6 +237,7 @@ class Policy:
             config.log_std_min,
             config.log_std_max,
             info,
+            config.action_range if kind == "gaussian" else 1.0,
         )
 
 

@@ -78,6 +78,7 @@ def test_config_roundtrip_and_validation():
         "algorithm": "ppo",
         "eval_cases": ("random7",),
         "critic_neighbors": 0,
+        "action_range": 0.9,
     }
     for name, value in bad.items():
         with pytest.raises(ValueError, match=name):
@@ -87,6 +88,8 @@ def test_config_roundtrip_and_validation():
     # a global critic cannot serve a team-size range
     with pytest.raises(ValueError, match="critic='per_robot'.*team-size range"):
         make_train(dataclasses.replace(MIXED, critic="per_robot"))
+    with pytest.raises(ValueError, match="action_range must be 1 for algorithm='maddpg'"):
+        make_train(dataclasses.replace(TINY, algorithm="maddpg", action_range=1.25))
     with pytest.raises(ValueError, match="unknown algorithm 'ppo'.*masac"):
         make_algorithm(dataclasses.replace(TINY, algorithm="ppo"))
     assert set(ALGORITHMS) >= {"masac"}

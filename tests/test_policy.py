@@ -15,8 +15,12 @@ from masac_jax.algos import make_algorithm
 from masac_jax.policy import DYNAMICS_FIELDS, OBS_FIELDS, Policy, load_pretrained
 
 
-def _policy(kind: str) -> Policy:
-    cfg = dataclasses.replace(TINY, algorithm="masac" if kind == "gaussian" else "maddpg")
+def _policy(kind: str, action_range: float = 1.0) -> Policy:
+    cfg = dataclasses.replace(
+        TINY,
+        algorithm="masac" if kind == "gaussian" else "maddpg",
+        action_range=action_range,
+    )
     algo = make_algorithm(cfg)
     st = jax.jit(algo.init)(jax.random.PRNGKey(0), cfg.default_hparams())
     return Policy.from_config(algo.actor_params(st), cfg, algo.actors.kind, {"note": "test"})
@@ -39,6 +43,30 @@ def test_save_load_roundtrip_keeps_actions(kind, tmp_path):
     else:
         with pytest.raises(ValueError, match="deterministic policy has no sampled actions"):
             pol.act(obs, jax.random.PRNGKey(2))
+
+
+def test_widened_action_range_saturates_at_a_finite_mean_and_survives_save_load(tmp_path):
+    narrow, wide = _policy("gaussian"), _policy("gaussian", action_range=1.25)
+    obs = 3.0 * jax.random.normal(jax.random.PRNGKey(1), (64, 4, wide.obs_dim))
+    a1, a2 = np.asarray(narrow.act(obs)), np.asarray(wide.act(obs))
+    np.testing.assert_allclose(a2, np.clip(1.25 * a1, -1.0, 1.0), atol=1e-6)
+    assert np.abs(a1).max() < 1.0 and (np.abs(a2) == 1.0).any()
+    key = jax.random.PRNGKey(2)
+    (s1, lp1), (s2, lp2) = (p.actors.sample(p.actor_params, obs, key) for p in (narrow, wide))
+    np.testing.assert_allclose(s2, np.clip(1.25 * s1, -1.0, 1.0), atol=1e-6)
+    np.testing.assert_allclose(lp1 - lp2, 2 * np.log(1.25), rtol=1e-4)
+    wide.save(tmp_path)
+    back = Policy.load(tmp_path)
+    assert back.actors.action_range == 1.25
+    np.testing.assert_array_equal(back.act(obs), wide.act(obs))
+    meta = json.loads((tmp_path / "policy.json").read_text())
+    del meta["action_range"]  # a policy saved before the field existed acts as Eq. (10)
+    (tmp_path / "policy.json").write_text(json.dumps(meta))
+    assert Policy.load(tmp_path).actors.action_range == 1.0
+    meta["action_range"] = 0.5
+    (tmp_path / "policy.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="action_range must be a finite number >= 1"):
+        Policy.load(tmp_path)
 
 
 def test_policy_fixes_observation_and_dynamics_fields():
