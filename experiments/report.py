@@ -15,6 +15,7 @@ copied by hand.
 
 from __future__ import annotations
 
+import csv
 import functools
 import itertools
 import json
@@ -44,6 +45,7 @@ __all__ = [
     "render_document",
     "plan_speed_md",
     "validation_md",
+    "training_curves_md",
     "stale_tables",
     "tables_markdown",
 ]
@@ -67,6 +69,7 @@ SOURCES = {
         f"val_{path.stem.removesuffix('_val')}": path
         for path in sorted((ROOT / "docs" / "results" / "training").glob("*_val.json"))
     },
+    "training_curves": ROOT / "docs" / "results" / "training",
 }
 """The committed results files, by name (a learned baseline's is absent until one is shipped)."""
 DOCUMENTS = (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")))
@@ -488,6 +491,50 @@ def validation_md(res: dict[str, Any]) -> str:
     return "\n".join(lines) + f"\n\n`{res['command']}`"
 
 
+SHIPPED_CURVES = (
+    ("ar125x3", "`cpu` preset (`runs/ar125x3`, shipped)"),
+    ("s12x3", "`action_range=1` (`runs/s12x3`, shipped before)"),
+    ("cpu3mp", "6 slots (`runs/cpu3mp`)"),
+)
+"""The runs of the shipped policy's training-curve table: ``*_eval.csv`` stem and row label."""
+CURVE_STEPS = (106_000, 138_000, 170_000, 202_000, 234_000, 266_000, 298_000, 302_000)
+"""Its columns, in world-steps."""
+
+
+def _read_eval_csv(path: Path) -> list[dict[str, float]]:
+    with path.open() as f:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def training_curves_md(
+    runs: dict[str, list[dict[str, float]]],
+    rows: tuple[tuple[str, str], ...] = SHIPPED_CURVES,
+    steps: tuple[int, ...] = CURVE_STEPS,
+    cases: tuple[str, ...] = ("random3", "random6"),
+) -> str:
+    """Validation success / collision-episode share along training runs (``runs``: each
+    ``docs/results/training/NAME_eval.csv`` by ``NAME``): at each world-step count, the mean over
+    the run's seeds of the mean over ``cases``; ``-`` where the run has no evaluation there."""
+    lines = [
+        "| world-steps | " + " | ".join(f"{t // 1000}k" for t in steps) + " |",
+        "|---" + "|---:" * len(steps) + "|",
+    ]
+    for name, label in rows:
+        cells = []
+        for t in steps:
+            at = [r for r in runs[name] if r["env_steps"] == t]
+            if not at:
+                cells.append("-")
+                continue
+            mean = lambda m, at=at: (
+                sum(r[f"{c}/{m}"] for r in at for c in cases) / (len(at) * len(cases))
+            )
+            cells.append(f"{mean('success'):.2f} / {mean('collision_episode'):.2f}")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    files = ", ".join(f"`{name}_eval.csv`" for name, _ in rows)
+    return "\n".join(lines) + f"\n\nFrom {files} in `docs/results/training/`."
+
+
 TABLES: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
     "table3": ("evaluate", table3_md),
     "seeds": ("evaluate", seeds_md),
@@ -507,6 +554,7 @@ TABLES: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
     "backend_status": ("backend", backend_status_md),
     "plan_speed": ("plan_speed", plan_speed_md),
     **{name: (name, validation_md) for name in SOURCES if name.startswith("val_")},
+    "training_curves": ("training_curves", training_curves_md),
 }
 """The tables a document can mark: the results file (``SOURCES``) and the renderer of each."""
 
@@ -594,12 +642,18 @@ def tables_markdown(res: dict[str, Any]) -> str:
 
 def _load_sources(sources: dict[str, Path]) -> dict[str, dict[str, Any] | None]:
     """Each source's contents; ``None`` for a shipped baseline's evaluation that is absent."""
-    return {
-        name: json.loads(path.read_text())
-        if path.exists() or name not in _BASELINE_SOURCES
-        else None
-        for name, path in sources.items()
-    }
+    out: dict[str, Any] = {}
+    for name, path in sources.items():
+        if path.is_dir():  # the training runs' validation curves, by run name
+            out[name] = {
+                p.stem.removesuffix("_eval"): _read_eval_csv(p)
+                for p in sorted(path.glob("*_eval.csv"))
+            }
+        elif path.exists() or name not in _BASELINE_SOURCES:
+            out[name] = json.loads(path.read_text())
+        else:
+            out[name] = None
+    return out
 
 
 def render_document(text: str, data: dict[str, dict[str, Any]], where: str = "document") -> str:

@@ -373,6 +373,7 @@ PRESETS: dict[str, TrainConfig] = {
         critic_hidden=(256, 256),
         critic="knn",
         share_actor_params=True,
+        action_range=1.25,
         alpha_init=0.01,
         lr_actor=3e-4,
         lr_critic=1e-3,

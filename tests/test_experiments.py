@@ -496,3 +496,24 @@ def test_compare_validation_scores_every_seed_and_their_mean(run_dir, tmp_path):
         compare_validation.parse_cases(["random3=0"])
     with pytest.raises(ValueError, match=r"run_dirs: .* \(no config.json\)"):
         compare_validation.main([str(tmp_path), "--out", str(out)])
+
+
+def test_training_curves_table_averages_seeds_and_cases_from_eval_csv(tmp_path):
+    from experiments.report import SHIPPED_CURVES, TABLES, _load_sources, training_curves_md
+
+    header = "chunk,seed,env_steps,random3/success,random3/collision_episode,"
+    header += "random6/success,random6/collision_episode"
+    rows = ["1,0,100,0.5,0.0,0.7,0.2", "1,1,100,0.7,0.1,0.9,0.1", "2,0,200,1.0,0.0,1.0,0.0"]
+    (tmp_path / "a_eval.csv").write_text("\n".join([header, *rows]) + "\n")
+    (tmp_path / "a_val.json").write_text("{}")  # other files in the folder are not curves
+    runs = _load_sources({"training_curves": tmp_path})["training_curves"]
+    assert set(runs) == {"a"} and len(runs["a"]) == 3
+    table = training_curves_md(runs, rows=(("a", "run a"),), steps=(100, 200, 300)).splitlines()
+    assert table[0] == "| world-steps | 0k | 0k | 0k |"
+    # 100 steps: success (0.5 + 0.7 + 0.7 + 0.9) / 4, collisions (0 + 0.2 + 0.1 + 0.1) / 4
+    assert table[2] == "| run a | 0.70 / 0.10 | 1.00 / 0.00 | - |"
+    assert table[-1] == "From `a_eval.csv` in `docs/results/training/`."
+    # the committed table's runs all have their eval.csv committed
+    committed = _load_sources({"training_curves": report.SOURCES["training_curves"]})
+    assert {name for name, _ in SHIPPED_CURVES} <= set(committed["training_curves"])
+    assert TABLES["training_curves"] == ("training_curves", training_curves_md)

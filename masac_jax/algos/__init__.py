@@ -23,9 +23,12 @@ assert tuple(ALGORITHMS) == ALGORITHM_NAMES
 
 
 LEARNER_DEFAULTS: dict[str, dict[str, object]] = {
-    "maac": {"critic": "attention"},
+    "maddpg": {"action_range": 1.0},
+    "matd3": {"action_range": 1.0},
+    "maac": {"critic": "attention", "action_range": 1.0},
 }
-"""TrainConfig fields a learner needs that the presets do not set (MAAC's attention critic)."""
+"""TrainConfig fields a learner needs that the presets do not set (MAAC's attention critic; the
+actions of Eq. (10) for every learner but MASAC, whose ``cpu`` preset widens them)."""
 
 
 def learner_config(config: TrainConfig, name: str) -> TrainConfig:
