@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from configs import OPTIMIZED, TINY, allclose, make_batch
 
-from masac_jax.algos import ALGORITHMS, make_algorithm
+from masac_jax.algos import ALGORITHMS, learner_config, make_algorithm
 from masac_jax.algos.common import make_critics
 from masac_jax.algos.ddpg import exploration_std, smooth_actions
 from masac_jax.algos.maac import make_maac_losses
@@ -193,11 +193,11 @@ def test_learner_learns_two_robot_task_with_interaction(name):
         arena_half_size=TWO_ROBOTS.arena_half_size,
         episode_length=TWO_ROBOTS.episode_length,
     )
+    # the preset as `--algo NAME` gives it: the learner's own defaults (MAAC's attention critic,
+    # Eq. (10)'s action range for every learner but MASAC)
     cfg = dataclasses.replace(
-        PRESETS["cpu"],
+        learner_config(PRESETS["cpu"], name),
         env=env,
-        algorithm=name,
-        critic="attention" if name == "maac" else "knn",
         actor_hidden=(64, 64),
         critic_hidden=(64, 64),
         batch_size=64,

@@ -11,7 +11,7 @@ import pytest
 from configs import LOCAL, MIXED, TINY, allclose, init_algo, make_batch
 
 from envs import EnvParams, MultiRobotEnv
-from masac_jax.algos import ALGORITHMS, make_algorithm
+from masac_jax.algos import ALGORITHMS, learner_config, make_algorithm
 from masac_jax.algos.masac import make_losses
 from masac_jax.buffer import buffer_add, buffer_init, buffer_sample
 from masac_jax.config import PRESETS, config_from_dict, config_to_dict
@@ -90,6 +90,12 @@ def test_config_roundtrip_and_validation():
         make_train(dataclasses.replace(MIXED, critic="per_robot"))
     with pytest.raises(ValueError, match="action_range must be 1 for algorithm='maddpg'"):
         make_train(dataclasses.replace(TINY, algorithm="maddpg", action_range=1.25))
+    # `--algo NAME` on the default preset (action_range 1.25) gives the other learners Eq. (10)
+    assert PRESETS["cpu"].action_range == 1.25
+    for name in ("maddpg", "matd3", "maac"):
+        cfg = learner_config(PRESETS["cpu"], name)
+        cfg.validate()
+        assert cfg.action_range == 1.0
     with pytest.raises(ValueError, match="unknown algorithm 'ppo'.*masac"):
         make_algorithm(dataclasses.replace(TINY, algorithm="ppo"))
     assert set(ALGORITHMS) >= {"masac"}
