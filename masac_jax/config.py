@@ -275,10 +275,6 @@ class TrainConfig:
                 f"TrainConfig.critic={self.critic!r} reads a fixed-size global state; with a "
                 f"team-size range ({lo}..{hi}) use one of {LOCAL_CRITICS}"
             )
-        if not (self.action_range >= 1 and math.isfinite(self.action_range)):
-            raise ValueError(
-                f"TrainConfig.action_range must be a finite number >= 1, got {self.action_range!r}"
-            )
         if self.algorithm != "masac" and self.action_range != 1:
             raise ValueError(
                 f"TrainConfig.action_range must be 1 for algorithm={self.algorithm!r} "
@@ -320,6 +316,7 @@ class TrainConfig:
             "target_noise_clip": (self.target_noise_clip >= 0, ">= 0"),
             "maac_policy_grad_clip": (self.maac_policy_grad_clip >= 0, ">= 0"),
             "log_std_max": (self.log_std_max > self.log_std_min, "> log_std_min"),
+            "action_range": (self.action_range >= 1, ">= 1"),
         }
         for name, (ok, want) in checks.items():
             if not ok or not math.isfinite(float(getattr(self, name))):

@@ -237,7 +237,7 @@ class Policy:
             config.log_std_min,
             config.log_std_max,
             info,
-            config.action_range if kind == "gaussian" else 1.0,
+            config.action_range,
         )
 
 

@@ -52,7 +52,7 @@ def make_actors(config: TrainConfig, kind: str) -> Actors:
         1 if config.share_actor_params else config.num_robots,
         config.log_std_min,
         config.log_std_max,
-        config.action_range if kind == "gaussian" else 1.0,
+        config.action_range,
     )
 
 
