@@ -492,12 +492,15 @@ def validation_md(res: dict[str, Any]) -> str:
 
 
 SHIPPED_CURVES = (
-    ("ar125x3", "`cpu` preset (`runs/ar125x3`, shipped)"),
-    ("s12x3", "`action_range=1` (`runs/s12x3`, shipped before)"),
+    ("ar125long", "`cpu` preset (`runs/ar125long`, shipped)"),
+    ("s12x3", "`action_range=1`, 300k (`runs/s12x3`)"),
     ("cpu3mp", "6 slots (`runs/cpu3mp`)"),
 )
 """The runs of the shipped policy's training-curve table: ``*_eval.csv`` stem and row label."""
-CURVE_STEPS = (106_000, 138_000, 170_000, 202_000, 234_000, 266_000, 298_000, 302_000)
+CURVE_STEPS = (
+    106_000, 138_000, 170_000, 202_000, 234_000, 266_000, 298_000,
+    330_000, 362_000, 394_000, 426_000, 458_000, 490_000, 502_000,
+)  # fmt: skip
 """Its columns, in world-steps."""
 
 
