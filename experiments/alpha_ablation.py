@@ -49,7 +49,6 @@
 # `jupytext --sync experiments/alpha_ablation.ipynb` keeps the paired `.py` in step.
 
 # %%
-import csv
 import json
 import os
 import tempfile
@@ -59,6 +58,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import masac_jax
+from experiments.logs import read_rows
 
 # %% tags=["parameters"]
 run_dir = os.environ.get("MASAC_ABLATION_RUN", "runs/alpha_ablation")
@@ -92,11 +92,6 @@ if not alphas:
 config = meta["config"]
 
 
-def read(name: str) -> list[dict[str, str]]:
-    with open(run_dir / name) as f:
-        return list(csv.DictReader(f))
-
-
 def curves(rows: list[dict[str, str]], key: str) -> tuple[np.ndarray, np.ndarray]:
     """``(env steps [C], values [A, S, C])`` of a per-chunk, per-member column."""
     members = len(alphas) * seeds
@@ -107,7 +102,7 @@ def curves(rows: list[dict[str, str]], key: str) -> tuple[np.ndarray, np.ndarray
     return steps, vals.reshape(len(alphas), seeds, c)
 
 
-metrics, evals = read("metrics.csv"), read("eval.csv")
+metrics, evals = read_rows(run_dir / "metrics.csv"), read_rows(run_dir / "eval.csv")
 slots = sorted(int(k[6:]) for k in metrics[0] if k.startswith("alpha_") and k[6:].isdigit())
 steps, ret = curves(metrics, "return")
 members = len(alphas) * seeds

@@ -19,6 +19,7 @@ import jax
 import numpy as np
 
 from experiments.cases import Case, env_overrides, scene_batch
+from experiments.logs import read_rows
 from experiments.paper import LEARNED_BASELINES, METHOD_NAMES
 from experiments.reference import reference_summary
 
@@ -373,10 +374,7 @@ def learning_curve(run_dir: Path) -> dict[str, Any]:
     """Validation success against world-steps for each seed of a training run (its
     ``eval.csv``: the deterministic policy on the validation scenes of the run's ``eval_cases``,
     drawn from ``VAL_SEED``), with the mean and std over seeds at each evaluation."""
-    import csv
-
-    with open(Path(run_dir) / "eval.csv") as f:
-        rows = list(csv.DictReader(f))
+    rows = read_rows(Path(run_dir) / "eval.csv")
     by_step: dict[float, dict[int, float]] = {}
     for r in rows:
         by_step.setdefault(float(r["env_steps"]), {})[int(r["seed"])] = float(r["success"])

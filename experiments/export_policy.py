@@ -21,6 +21,7 @@ import jax
 import numpy as np
 
 from experiments._cli import command, parser
+from experiments.logs import read_rows
 from masac_jax.checkpoint import Checkpointer
 from masac_jax.evaluate import CASES, evaluate_case
 from masac_jax.policy import Policy, load_policy
@@ -58,15 +59,12 @@ def policy_report(policy: Policy, episodes: int = 100, split: str = "test") -> d
 def select_on_validation(run_dir: Path) -> tuple[int, int]:
     """``(step, seed)``: the kept checkpoint with the best mean validation score over seeds, and
     the best seed there (score: success minus collision share, as in ``eval.csv``)."""
-    import csv
-
     with Checkpointer(run_dir / "checkpoints") as ck:
         steps = ck.steps()
     path = run_dir / "eval.csv"
     if not steps or not path.exists():
         raise FileNotFoundError(f"{run_dir}: no checkpoints or no eval.csv to select on")
-    with open(path) as f:
-        rows = list(csv.DictReader(f))
+    rows = read_rows(path)
     score: dict[int, dict[int, float]] = {}
     for r in rows:
         step = int(r["chunk"]) + 1  # eval.csv counts chunks from 0, checkpoints from 1

@@ -16,7 +16,6 @@ evaluation at each checkpoint), ``reward_curve.png``, orbax checkpoints under ``
 from __future__ import annotations
 
 import argparse
-import csv
 import dataclasses
 import json
 import math
@@ -30,6 +29,7 @@ import numpy as np
 import tyro
 
 from experiments._cli import command
+from experiments.logs import read_rows, truncate_rows, write_rows
 from masac_jax.config import PRESETS, TrainConfig, config_from_dict, config_to_dict
 
 __all__ = ["RunOptions", "RunResult", "cli", "main", "parse", "run"]
@@ -200,8 +200,7 @@ def _reward_curve(csv_path: Path, png_path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    with open(csv_path) as f:
-        rows = list(csv.DictReader(f))
+    rows = read_rows(csv_path)
     if not rows:
         return
     seeds = sorted({int(r["seed"]) for r in rows})
@@ -334,7 +333,7 @@ def run(
             start_chunk, state = restored
             if lead:  # drop rows logged after the restored checkpoint
                 for log in logs:
-                    _truncate_log(log, start_chunk)
+                    truncate_rows(log, start_chunk)
     if state is None:
         state = warm_fn(init_fn(keys, hp), hp)
         if lead:
@@ -368,7 +367,7 @@ def run(
         state = new_state
         steps_per_s = config.iters_per_chunk * config.env_steps_per_iter * members / dt
         if lead:
-            _write_csv(csv_path, _scalar_rows(m, c, steps_per_s, config.num_robots))
+            write_rows(csv_path, _scalar_rows(m, c, steps_per_s, config.num_robots))
         bar.update(1)
         bar.set_postfix(
             steps_s=f"{steps_per_s:,.0f}",
@@ -386,7 +385,7 @@ def run(
                 for r in ev_rows:
                     r["env_steps"] = float(m["env_steps"][r["seed"]])
                     r.pop("steps_per_s")
-                _write_csv(out / "eval.csv", ev_rows)
+                write_rows(out / "eval.csv", ev_rows)
     bar.close()
     ckpt.close()
     if last_eval is None:
@@ -396,28 +395,6 @@ def run(
         (out / "eval.json").write_text(json.dumps(result, indent=2))
         _reward_curve(csv_path, out / "reward_curve.png")
     return RunResult(state=state, eval=result, out=out)
-
-
-def _truncate_log(path: Path, before_chunk: int) -> None:
-    """Keeps the rows of a per-chunk CSV log whose chunk precedes ``before_chunk``."""
-    if not path.exists():
-        return
-    with open(path) as f:
-        rows = [r for r in csv.DictReader(f) if int(r["chunk"]) < before_chunk]
-    _write_csv(path, rows, mode="w")
-
-
-def _write_csv(path: Path, rows: list[dict[str, Any]], mode: str = "a") -> None:
-    if not rows:
-        if mode == "w":
-            path.unlink(missing_ok=True)
-        return
-    new = mode == "w" or not path.exists()
-    with open(path, mode, newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        if new:
-            w.writeheader()
-        w.writerows(rows)
 
 
 def _eval_summary(ev: dict[str, np.ndarray], config, chunks: int) -> dict[str, Any]:
