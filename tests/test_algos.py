@@ -171,8 +171,10 @@ def test_baseline_trains_deterministically_with_finite_metrics(name, tmp_path):
 TWO_ROBOTS = EvalCase("random", 2, 0.6, 30)
 # World-steps per learner: the deterministic learners' noise schedule spans the budget, and they
 # need about twice the soft learners' (measured: MADDPG 0.29 and 0.79 success on two seeds at 50k,
-# MATD3 0.09 on both; 0.92 / 4 % and 1.00 / 23 % collision episodes at 100k, seed 0).
-LEARN_BUDGET = {"masac": 50_000, "maac": 50_000, "maddpg": 100_000, "matd3": 100_000}
+# MATD3 0.09 on both; 0.92 / 4 % and 1.00 / 23 % collision episodes at 100k, seed 0). Seed 0 of
+# the soft learners, success / collision episodes after each 4k-step chunk: MASAC 0.35, 0.77,
+# 0.92 / 0.5 % at 32k, 36k, 40k; MAAC 0.66, 0.85, 0.86 / 2.5 %.
+LEARN_BUDGET = {"masac": 40_000, "maac": 40_000, "maddpg": 100_000, "matd3": 100_000}
 
 
 @pytest.mark.slow
