@@ -2,12 +2,16 @@
 
     python -m experiments.compare_validation RUN_DIR [RUN_DIR ...] --out FILE.json
     python -m experiments.compare_validation runs/a runs/b --out v.json --cases random3=500
+    python -m experiments.compare_validation runs/a --failures --out v.json   # and why robots fail
 
 For every run, the kept checkpoint ``export_policy.select_on_validation`` picks (the best mean
 validation score over seeds) and every seed's deterministic policy there, evaluated on
 validation scenes (``split="val"``, the key checkpoints are chosen on, disjoint from the test
 scenes reports use) of each case (``masac_jax.evaluate.CASES``; default ``DEFAULT_CASES``).
-Writes success and collision-episode share per seed, their means per run, and the command. This
+Writes success and collision-episode share per seed, their means per run, and the command; with
+``--failures`` also, per seed and case, the share of the robots that never reached their goal
+and ended stalled or still moving (``masac_jax.evaluate.failure_metrics``), and the mean distance
+those robots had left. This
 is how the one-seed design variants of ``docs/training.md`` are compared with the shipped run
 before any of them is evaluated on the test scenes.
 """
@@ -18,12 +22,19 @@ import json
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from experiments._cli import command, parser
 from experiments.export_policy import case_metrics, select_on_validation
-from masac_jax.evaluate import CASES
-from masac_jax.policy import load_policies
+from masac_jax.evaluate import (
+    CASES,
+    STALL_SPEED,
+    STALL_WINDOW,
+    evaluate_case,
+    failure_metrics,
+)
+from masac_jax.policy import Policy, load_policies
 
 DEFAULT_CASES = {
     "random3": 500,
@@ -51,25 +62,57 @@ def parse_cases(items: list[str] | None) -> dict[str, int]:
     return out
 
 
-def compare(run_dirs: list[Path], cases: dict[str, int]) -> dict:
+def failure_modes(policy: Policy, name: str, episodes: int, split: str = "val") -> dict:
+    """``policy``'s failed robots on ``episodes`` scenes of case ``name``: the shares of all its
+    robots that ended stalled and still moving (mean over episodes), and the mean distance (m)
+    a failed robot had left (0 without one)."""
+    base = policy.env_params(CASES[name].num_robots)
+    m = jax.jit(
+        lambda: evaluate_case(policy.controller, name, base, episodes, split, True, failure_metrics)
+    )()
+    m = {k: np.asarray(v, np.float64) for k, v in m.items()}
+    return {
+        "stalled": round(float(m["stalled"].mean()), 4),
+        "moving": round(float(m["moving"].mean()), 4),
+        "distance_left": round(float(m["distance_left"].sum() / max(m["failed"].sum(), 1)), 3),
+    }
+
+
+def _mean_rows(rows: list[dict], cases: dict[str, int], keys) -> dict:
+    return {c: {k: round(float(np.mean([r[c][k] for r in rows])), 4) for k in keys} for c in cases}
+
+
+def compare(run_dirs: list[Path], cases: dict[str, int], failures: bool = False) -> dict:
     """``{"policies": {label: {case: [success, collision_episode]}}, "means": {...}}`` for
-    every seed of every run at its validation-chosen checkpoint (3 decimals)."""
-    policies, means = {}, {}
+    every seed of every run at its validation-chosen checkpoint (3 decimals); with ``failures``
+    also ``"failures"`` and ``"failure_means"``, of ``failure_modes``, in the same layout."""
+    policies, means, fails, fail_means = {}, {}, {}, {}
     for run in run_dirs:
         step, _ = select_on_validation(run)
-        rows = []
+        rows, frows = [], []
         for seed, pol in enumerate(load_policies(run, step)):
             row = {}
             for name, n in cases.items():
                 m = case_metrics(pol, name, n, "val")
                 row[name] = [round(m["success"], 3), round(m["collision_episode"], 3)]
-            policies[f"{run} seed {seed}, checkpoint chunk {step}"] = row
+            label = f"{run} seed {seed}, checkpoint chunk {step}"
+            policies[label] = row
             rows.append(row)
             print(f"{run} seed {seed} @ {step}: {row}", flush=True)
-        means[f"{run}, mean over {len(rows)} seeds"] = {
+            if failures:
+                fails[label] = {name: failure_modes(pol, name, n) for name, n in cases.items()}
+                frows.append(fails[label])
+                print(f"  failures: {fails[label]}", flush=True)
+        label = f"{run}, mean over {len(rows)} seeds"
+        means[label] = {
             c: [round(float(np.mean([r[c][i] for r in rows])), 3) for i in (0, 1)] for c in cases
         }
-    return {"policies": policies, "means": means}
+        if failures:
+            fail_means[label] = _mean_rows(frows, cases, ("stalled", "moving", "distance_left"))
+    out = {"policies": policies, "means": means}
+    if failures:
+        out.update(failures=fails, failure_means=fail_means)
+    return out
 
 
 def _parser():
@@ -82,6 +125,11 @@ def _parser():
         default=None,
         metavar="NAME=EPISODES",
         help=f"validation episodes per case (default: {DEFAULT_CASES})",
+    )
+    ap.add_argument(
+        "--failures",
+        action="store_true",
+        help="also how the robots that never reached their goal ended: stalled or still moving",
     )
     return ap
 
@@ -96,11 +144,18 @@ def main(argv: list[str] | None = None) -> dict:
         "what": "success and collision-episode share on validation scenes "
         "(masac_jax.evaluate.evaluate_case, split='val'), episodes per case: "
         + ", ".join(f"{c} {n}" for c, n in cases.items())
-        + "; each seed at the checkpoint experiments.export_policy chose on the run's eval.csv",
+        + "; each seed at the checkpoint experiments.export_policy chose on the run's eval.csv"
+        + (
+            "; failures: shares of the robots that never reached their goal and ended stalled "
+            f"(mean speed over the last {STALL_WINDOW} steps below {STALL_SPEED} m/s) or still "
+            "moving, mean distance left by such a robot (m)"
+            if args.failures
+            else ""
+        ),
         "command": " ".join(
             ["python -m experiments.compare_validation", *(sys.argv[1:] if argv is None else argv)]
         ),
-        **compare(args.run_dirs, cases),
+        **compare(args.run_dirs, cases, args.failures),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(doc, indent=1) + "\n")

@@ -15,7 +15,6 @@ copied by hand.
 
 from __future__ import annotations
 
-import csv
 import functools
 import itertools
 import json
@@ -26,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from experiments._cli import parser
+from experiments.logs import read_rows
 from experiments.paper import (
     BACKEND_LABELS,
     LEARNED_BASELINES,
@@ -70,6 +70,7 @@ SOURCES = {
         for path in sorted((ROOT / "docs" / "results" / "training").glob("*_val.json"))
     },
     "training_curves": ROOT / "docs" / "results" / "training",
+    "evaluate_margin0": ROOT / "docs" / "results" / "evaluate_margin0" / "results.json",
 }
 """The committed results files, by name (a learned baseline's is absent until one is shipped)."""
 DOCUMENTS = (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")))
@@ -239,6 +240,26 @@ def curves_md(res: dict[str, Any]) -> str:
         seeds = len(c["per_seed"][0])
         lines.append(f"| {c['label']} ({seeds} seeds) | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def runs_md(res: dict[str, Any]) -> str:
+    """Each evaluated training run over its seeds, one row per run: success and the share of
+    episodes with a collision on each Table III case, mean ± std over seeds (test scenes)."""
+    runs = res.get("runs") or []
+    if not runs:
+        return "No training run was evaluated (`--runs`)."
+    cases = res["sections"]["table3"]
+    heads = [f"{res['cases'][c]['num_robots']} robots: success / collision episodes" for c in cases]
+    lines = ["| Run | " + " | ".join(heads) + " |", "|---" + "|---:" * len(cases) + "|"]
+    for run in runs:
+        cells = []
+        for c in cases:
+            sp = run["cases"][c]["spread"]
+            success, collided = sp["success"], sp["collision_episodes"]
+            cells.append(f"{_pm(success, '.1f', 100)} % / {_pm(collided, '.1f', 100)} %")
+        seeds = len(run["cases"][cases[0]]["per_seed"])
+        lines.append(f"| {run['label']} ({seeds} seeds) | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + f"\n\n`{res['settings']['command']}`"
 
 
 def scenes_md(res: dict[str, Any]) -> str:
@@ -491,6 +512,25 @@ def validation_md(res: dict[str, Any]) -> str:
     return "\n".join(lines) + f"\n\n`{res['command']}`"
 
 
+def failures_md(res: dict[str, Any]) -> str:
+    """How the robots that never reached their goal ended, per case, mean over each run's seeds
+    (``experiments.compare_validation --failures``): the shares of all robots that ended stalled
+    and still moving, and the distance a failed robot had left."""
+    means = res.get("failure_means")
+    if not means:
+        return "This comparison was run without `--failures`."
+    cases = list(next(iter(means.values())))
+    lines = ["| run | " + " | ".join(cases) + " |", "|---|" + "---|" * len(cases)]
+    for run, per_case in means.items():
+        name, _, rest = run.partition(", ")
+        cells = [
+            f"{100 * f['stalled']:.1f} % / {100 * f['moving']:.1f} % / {f['distance_left']:.2f} m"
+            for f in (per_case[c] for c in cases)
+        ]
+        lines.append(f"| `{name}`, {rest} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + f"\n\n`{res['command']}`"
+
+
 SHIPPED_CURVES = (
     ("ar125long", "`cpu` preset (`runs/ar125long`, shipped)"),
     ("s12x3", "`action_range=1`, 300k (`runs/s12x3`)"),
@@ -505,8 +545,7 @@ CURVE_STEPS = (
 
 
 def _read_eval_csv(path: Path) -> list[dict[str, float]]:
-    with path.open() as f:
-        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
+    return [{k: float(v) for k, v in row.items()} for row in read_rows(path)]
 
 
 def training_curves_md(
@@ -557,7 +596,10 @@ TABLES: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
     "backend_status": ("backend", backend_status_md),
     "plan_speed": ("plan_speed", plan_speed_md),
     **{name: (name, validation_md) for name in SOURCES if name.startswith("val_")},
+    **{f"failures_{name[4:]}": (name, failures_md) for name in SOURCES if name.startswith("val_")},
     "training_curves": ("training_curves", training_curves_md),
+    "curves_margin0": ("evaluate_margin0", curves_md),
+    "runs_margin0": ("evaluate_margin0", runs_md),
 }
 """The tables a document can mark: the results file (``SOURCES``) and the renderer of each."""
 

@@ -26,6 +26,8 @@ __all__ = [
     "CASES",
     "EVAL_SEED",
     "REFERENCE_DENSITY",
+    "STALL_SPEED",
+    "STALL_WINDOW",
     "VAL_SEED",
     "EvalCase",
     "Rollout",
@@ -35,6 +37,7 @@ __all__ = [
     "eval_scenes",
     "evaluate",
     "evaluate_case",
+    "failure_metrics",
     "fixed_case",
     "random_case",
     "rollout",
@@ -240,6 +243,32 @@ def episode_metrics(r: Rollout) -> dict[str, jax.Array]:
     }
 
 
+STALL_SPEED = 0.05
+"""Mean speed (m/s) over an episode's last ``STALL_WINDOW`` steps below which a robot that never
+reached its goal counts as stalled rather than out of time."""
+STALL_WINDOW = 10
+"""Steps at the end of an episode over which ``failure_metrics`` averages the speed."""
+
+
+def failure_metrics(r: Rollout) -> dict[str, jax.Array]:
+    """Why robots fail, per episode (batch with ``vmap``), over the active robots that never came
+    within goal_radius: ``stalled``, the share of the active robots that ended stalled (mean speed
+    over the last ``STALL_WINDOW`` steps below ``STALL_SPEED``: a deadlock, or a yield that never
+    resolved); ``moving``, the share still moving at the end (out of time); ``distance_left``, the
+    sum over the failed robots of their final distance to the goal; ``failed``, their count."""
+    failed = ~r.reached.any(axis=0) & r.active  # [N]
+    speed = jnp.linalg.norm(r.vel[-STALL_WINDOW:], axis=-1).mean(axis=0)  # [N]
+    stalled = failed & (speed < STALL_SPEED)
+    n = jnp.maximum(r.active.sum(), 1)
+    left = jnp.linalg.norm(r.goal - r.pos[-1], axis=-1)
+    return {
+        "stalled": stalled.sum() / n,
+        "moving": (failed & ~stalled).sum() / n,
+        "distance_left": jnp.sum(jnp.where(failed, left, 0.0)),
+        "failed": failed.sum().astype(jnp.float32),
+    }
+
+
 def summarize(m: dict[str, jax.Array]) -> dict[str, jax.Array]:
     """Per-episode metrics ``[E]`` -> the episode means (collisions: the total over episodes;
     min_distance: the smallest)."""
@@ -264,10 +293,10 @@ def eval_scenes(
     )
 
 
-def _run(controller, starts, goals, params, key, per_episode):
+def _run(controller, starts, goals, params, key, per_episode, metrics=episode_metrics):
     keys = jax.random.split(key, starts.shape[0])
     rolls = jax.vmap(lambda s, g, k: rollout(controller, s, g, params, k))(starts, goals, keys)
-    m = jax.vmap(episode_metrics)(rolls)
+    m = jax.vmap(metrics)(rolls)
     return m if per_episode else summarize(m)
 
 
@@ -293,13 +322,18 @@ def evaluate_case(
     num_scenarios: int,
     split: str = "test",
     per_episode: bool = False,
+    metrics: Callable[[Rollout], dict[str, jax.Array]] = episode_metrics,
 ) -> dict[str, jax.Array]:
     """``evaluate`` on a case (``CASES`` name or ``EvalCase``) with ``base``'s observation,
-    dynamics and reward; ``split`` ``"test"`` (reporting) or ``"val"`` (selection) scenes."""
+    dynamics and reward; ``split`` ``"test"`` (reporting) or ``"val"`` (selection) scenes.
+    ``metrics``: the per-episode metrics (another than ``episode_metrics``, such as
+    ``failure_metrics``, needs ``per_episode``)."""
+    if metrics is not episode_metrics and not per_episode:
+        raise ValueError("metrics other than episode_metrics need per_episode=True")
     name = case if isinstance(case, str) else repr(case)
     case = CASES[case] if isinstance(case, str) else case
     params = case_params(case, base)
     key = _case_key(name, split)
     k_scene, k_run = jax.random.split(key)
     starts, goals = case_scenes(case, num_scenarios, k_scene, params.safe_distance)
-    return _run(controller, starts, goals, params, k_run, per_episode)
+    return _run(controller, starts, goals, params, k_run, per_episode, metrics)

@@ -337,6 +337,41 @@ def test_reference_matches_the_world():
     assert np.allclose(ref["distance"], np.maximum(length - params.goal_radius, 0), atol=1e-6)
 
 
+def test_failure_metrics_tell_stalled_from_still_moving_robots():
+    """One world, four slots, three robots: robot 0 drives to its goal, robot 1 never moves
+    (stalled), robot 2 drives at 0.3 of the bound (still moving at the end); the fourth slot
+    is inactive and counts nowhere."""
+    from masac_jax.evaluate import (
+        STALL_SPEED,
+        episode_metrics,
+        evaluate_case,
+        failure_metrics,
+        rollout,
+    )
+
+    params = EnvParams(num_robots=4, episode_length=30)
+    starts = jnp.array([[-0.8, -0.8], [-0.8, 0.8], [0.8, -0.8], [0.0, 0.0]])
+    goals = jnp.array([[-0.2, -0.8], [0.8, 0.8], [0.8, 0.8], [0.5, 0.5]])
+    gain = jnp.array([1.0, 0.0, 0.3, 1.0])[:, None]
+
+    def ctrl(key, obs, state):
+        d = state.goal - state.pos
+        return gain * d / jnp.maximum(jnp.abs(d).max(-1, keepdims=True), 1e-9)
+
+    active = jnp.array([True, True, True, False])
+    r = jax.jit(lambda: rollout(ctrl, starts, goals, params, jax.random.PRNGKey(0), None, active))()
+    f = {k: float(v) for k, v in failure_metrics(r).items()}
+    assert float(episode_metrics(r)["reached_fraction"]) == pytest.approx(1 / 3)
+    assert f["failed"] == 2 and f["stalled"] == pytest.approx(1 / 3)
+    assert f["moving"] == pytest.approx(1 / 3)
+    speed = np.linalg.norm(np.asarray(r.vel[-1, 2]))
+    assert speed > STALL_SPEED  # robot 2 cruises at 0.12 m/s
+    left = np.linalg.norm(np.asarray(goals - r.pos[-1])[1:3], axis=-1).sum()
+    assert f["distance_left"] == pytest.approx(float(left), rel=1e-5)
+    with pytest.raises(ValueError, match="need per_episode=True"):
+        evaluate_case(ctrl, "random3", params, 2, metrics=failure_metrics)
+
+
 @pytest.mark.parametrize(
     ("args", "match"),
     [
@@ -470,7 +505,7 @@ def test_compare_validation_scores_every_seed_and_their_mean(run_dir, tmp_path):
     from experiments import compare_validation
 
     out = tmp_path / "v.json"
-    args = [str(run_dir), "--out", str(out), "--cases", "random3=3", "crossing=2"]
+    args = [str(run_dir), "--out", str(out), "--cases", "random3=3", "crossing=2", "--failures"]
     doc = compare_validation.main(args)
     assert json.loads(out.read_text()) == doc
     assert doc["command"] == "python -m experiments.compare_validation " + " ".join(args)
@@ -482,7 +517,7 @@ def test_compare_validation_scores_every_seed_and_their_mean(run_dir, tmp_path):
         want = [round(float(np.mean([r[case][i] for r in seeds])), 3) for i in (0, 1)]
         assert mean[case] == want
     # the documents' validation tables render this file: one row per run, its means per case
-    from experiments.report import SOURCES, TABLES, validation_md
+    from experiments.report import SOURCES, TABLES, failures_md, validation_md
 
     table = validation_md(doc).splitlines()
     assert table[0] == "| run | random3 | crossing |"
@@ -490,6 +525,18 @@ def test_compare_validation_scores_every_seed_and_their_mean(run_dir, tmp_path):
     assert table[2].startswith(f"| `{run_dir}`, mean over 2 seeds | {s:.3f} / {100 * c:.1f} % |")
     assert table[-1] == f"`{doc['command']}`"
     assert {"val_s12x3", "val_k6x3"} <= set(SOURCES) and TABLES["val_k6x3"][1] is validation_md
+    # --failures: per seed and case, and their means, rendered as the failures tables
+    (fmean,) = doc["failure_means"].values()
+    assert set(doc["failures"]) == {k for k in doc["policies"] if k.startswith(f"{run_dir} seed")}
+    for case in ("random3", "crossing"):
+        f = fmean[case]
+        assert 0.0 <= f["stalled"] + f["moving"] <= 1.0 - s * (case == "random3") + 1e-3
+        assert f["distance_left"] >= 0.0
+    st, mv, left = (fmean["random3"][k] for k in ("stalled", "moving", "distance_left"))
+    row = failures_md(doc).splitlines()[2]
+    assert row.startswith(f"| `{run_dir}`, mean over 2 seeds | {100 * st:.1f} % / {100 * mv:.1f} %")
+    assert TABLES["failures_k6x3"][1] is failures_md
+    assert "without `--failures`" in failures_md(json.loads(Path(SOURCES["val_k6x3"]).read_text()))
     with pytest.raises(ValueError, match="--cases takes NAME=EPISODES"):
         compare_validation.parse_cases(["random5=3"])
     with pytest.raises(ValueError, match="--cases takes NAME=EPISODES"):
