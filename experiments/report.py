@@ -499,17 +499,19 @@ def plan_speed_md(res: dict[str, Any]) -> str:
 def validation_md(res: dict[str, Any]) -> str:
     """Validation success / collision-episode share per case, mean over each run's seeds at its
     validation-chosen checkpoint (``experiments.compare_validation --out``), and its command."""
-    means = res["means"]
+    return _means_table(res["means"], res["command"], lambda m: f"{m[0]:.3f} / {100 * m[1]:.1f} %")
+
+
+def _means_table(means: dict[str, dict], command: str, cell: Callable[[Any], str]) -> str:
+    """A ``compare_validation`` table: one row per run (``means``: its label to its value per
+    case), ``cell`` of each value, and the command."""
     cases = list(next(iter(means.values())))
-    lines = [
-        "| run | " + " | ".join(cases) + " |",
-        "|---|" + "---|" * len(cases),
-    ]
+    lines = ["| run | " + " | ".join(cases) + " |", "|---|" + "---|" * len(cases)]
     for run, per_case in means.items():
         name, _, rest = run.partition(", ")
-        cells = [f"{per_case[c][0]:.3f} / {100 * per_case[c][1]:.1f} %" for c in cases]
+        cells = [cell(per_case[c]) for c in cases]
         lines.append(f"| `{name}`, {rest} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + f"\n\n`{res['command']}`"
+    return "\n".join(lines) + f"\n\n`{command}`"
 
 
 def failures_md(res: dict[str, Any]) -> str:
@@ -519,16 +521,13 @@ def failures_md(res: dict[str, Any]) -> str:
     means = res.get("failure_means")
     if not means:
         return "This comparison was run without `--failures`."
-    cases = list(next(iter(means.values())))
-    lines = ["| run | " + " | ".join(cases) + " |", "|---|" + "---|" * len(cases)]
-    for run, per_case in means.items():
-        name, _, rest = run.partition(", ")
-        cells = [
+    return _means_table(
+        means,
+        res["command"],
+        lambda f: (
             f"{100 * f['stalled']:.1f} % / {100 * f['moving']:.1f} % / {f['distance_left']:.2f} m"
-            for f in (per_case[c] for c in cases)
-        ]
-        lines.append(f"| `{name}`, {rest} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + f"\n\n`{res['command']}`"
+        ),
+    )
 
 
 SHIPPED_CURVES = (
