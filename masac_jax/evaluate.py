@@ -15,6 +15,7 @@ import dataclasses
 import math
 import zlib
 from collections.abc import Callable
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -139,14 +140,38 @@ def _case_key(name: str, split: str) -> jax.Array:
 def case_scenes(
     case: EvalCase, num: int, key: jax.Array, safe_distance: float = 0.3
 ) -> tuple[jax.Array, jax.Array]:
-    """``num`` scenes ``[num, n, 2]`` of a case drawn from ``key``."""
+    """``num`` scenes ``[num, n, 2]`` of a case drawn from ``key``: one compiled program per
+    scenario, team, count and jitter (the same numbers as drawing them un-jitted, measured
+    bit-identical on the test and validation cases)."""
+    return _scenes(
+        key,
+        case.arena_half_size,
+        safe_distance,
+        scenario=case.scenario,
+        num_robots=case.num_robots,
+        num=num,
+        jitter=case.jitter,
+    )
+
+
+@partial(jax.jit, static_argnames=("scenario", "num_robots", "num", "jitter"))
+def _scenes(
+    key: jax.Array,
+    arena_half_size: jax.Array,
+    safe_distance: jax.Array,
+    *,
+    scenario: str,
+    num_robots: int,
+    num: int,
+    jitter: float,
+) -> tuple[jax.Array, jax.Array]:
     keys = jax.random.split(key, num)
-    fn = scenarios.get(case.scenario)
-    if case.scenario == "random":
-        return jax.vmap(lambda k: fn(k, case.num_robots, case.arena_half_size, safe_distance))(keys)
-    if case.scenario == "crossing":
-        return jax.vmap(lambda k: fn(k, jitter=case.jitter))(keys)
-    return jax.vmap(lambda k: fn(k, case.num_robots, jitter=case.jitter))(keys)
+    fn = scenarios.get(scenario)
+    if scenario == "random":
+        return jax.vmap(lambda k: fn(k, num_robots, arena_half_size, safe_distance))(keys)
+    if scenario == "crossing":
+        return jax.vmap(lambda k: fn(k, jitter=jitter))(keys)
+    return jax.vmap(lambda k: fn(k, num_robots, jitter=jitter))(keys)
 
 
 @struct.dataclass
