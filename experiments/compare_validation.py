@@ -22,19 +22,12 @@ import json
 import sys
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from experiments._cli import command, parser
 from experiments.export_policy import case_metrics, select_on_validation
-from masac_jax.evaluate import (
-    CASES,
-    STALL_SPEED,
-    STALL_WINDOW,
-    evaluate_case,
-    failure_metrics,
-)
-from masac_jax.policy import Policy, load_policies
+from masac_jax.evaluate import CASES, STALL_SPEED, STALL_WINDOW
+from masac_jax.policy import load_policies
 
 DEFAULT_CASES = {
     "random3": 500,
@@ -62,22 +55,6 @@ def parse_cases(items: list[str] | None) -> dict[str, int]:
     return out
 
 
-def failure_modes(policy: Policy, name: str, episodes: int, split: str = "val") -> dict:
-    """``policy``'s failed robots on ``episodes`` scenes of case ``name``: the shares of all its
-    robots that ended stalled and still moving (mean over episodes), and the mean distance (m)
-    a failed robot had left (0 without one)."""
-    base = policy.env_params(CASES[name].num_robots)
-    m = jax.jit(
-        lambda: evaluate_case(policy.controller, name, base, episodes, split, True, failure_metrics)
-    )()
-    m = {k: np.asarray(v, np.float64) for k, v in m.items()}
-    return {
-        "stalled": round(float(m["stalled"].mean()), 4),
-        "moving": round(float(m["moving"].mean()), 4),
-        "distance_left": round(float(m["distance_left"].sum() / max(m["failed"].sum(), 1)), 3),
-    }
-
-
 def _mean_rows(rows: list[dict], cases: dict[str, int], keys) -> dict:
     return {c: {k: round(float(np.mean([r[c][k] for r in rows])), 4) for k in keys} for c in cases}
 
@@ -85,23 +62,30 @@ def _mean_rows(rows: list[dict], cases: dict[str, int], keys) -> dict:
 def compare(run_dirs: list[Path], cases: dict[str, int], failures: bool = False) -> dict:
     """``{"policies": {label: {case: [success, collision_episode]}}, "means": {...}}`` for
     every seed of every run at its validation-chosen checkpoint (3 decimals); with ``failures``
-    also ``"failures"`` and ``"failure_means"``, of ``failure_modes``, in the same layout."""
+    also ``"failures"`` and ``"failure_means"`` (``case_metrics(..., failures=True)``, from the
+    same rollouts), in the same layout."""
     policies, means, fails, fail_means = {}, {}, {}, {}
     for run in run_dirs:
         step, _ = select_on_validation(run)
         rows, frows = [], []
         for seed, pol in enumerate(load_policies(run, step)):
-            row = {}
+            row, fail = {}, {}
             for name, n in cases.items():
-                m = case_metrics(pol, name, n, "val")
+                m = case_metrics(pol, name, n, "val", failures)
                 row[name] = [round(m["success"], 3), round(m["collision_episode"], 3)]
+                if failures:
+                    fail[name] = {
+                        "stalled": round(m["stalled"], 4),
+                        "moving": round(m["moving"], 4),
+                        "distance_left": round(m["distance_left"], 3),
+                    }
             label = f"{run} seed {seed}, checkpoint chunk {step}"
             policies[label] = row
             rows.append(row)
             print(f"{run} seed {seed} @ {step}: {row}", flush=True)
             if failures:
-                fails[label] = {name: failure_modes(pol, name, n) for name, n in cases.items()}
-                frows.append(fails[label])
+                fails[label] = fail
+                frows.append(fail)
                 print(f"  failures: {fails[label]}", flush=True)
         label = f"{run}, mean over {len(rows)} seeds"
         means[label] = {

@@ -15,6 +15,7 @@ asked for by name.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import jax
@@ -23,19 +24,71 @@ import numpy as np
 from experiments._cli import command, parser
 from experiments.logs import read_rows
 from masac_jax.checkpoint import Checkpointer
-from masac_jax.evaluate import CASES, evaluate_case
+from masac_jax.evaluate import (
+    CASES,
+    Rollout,
+    episode_metrics,
+    evaluate_case,
+    failure_metrics,
+    summarize,
+)
 from masac_jax.policy import Policy, load_policy
 
 REPORT_CASES = ("random3", "random6", "random12", "crossing", "one_sided6", "bilateral12")
 """The cases of ``eval.json`` (``masac_jax.evaluate.CASES``)."""
 
 
-def case_metrics(policy: Policy, name: str, episodes: int, split: str) -> dict[str, float]:
+def case_metrics(
+    policy: Policy, name: str, episodes: int, split: str, failures: bool = False
+) -> dict[str, float]:
     """Table III metrics of ``policy``'s deterministic actions on ``episodes`` scenes of case
-    ``name`` (``masac_jax.evaluate.CASES``) from the ``split`` key, in the policy's own world."""
-    base = policy.env_params(CASES[name].num_robots)
-    m = jax.jit(lambda: evaluate_case(policy.controller, name, base, episodes, split))()
-    return {k: float(v) for k, v in m.items()}
+    ``name`` (``masac_jax.evaluate.CASES``) from the ``split`` key, in the policy's own world.
+    ``failures`` adds, from the same rollouts, the shares of all robots that failed and ended
+    ``stalled`` or still ``moving`` (``masac_jax.evaluate.failure_metrics``, mean over episodes)
+    and the mean ``distance_left`` (m) of a failed robot (0 without one).
+
+    The program is compiled once per policy architecture, world and case, with the actor
+    parameters as its argument: every seed of a run (and every run of one preset) reuses it."""
+    summary, per_episode = _case_program(policy, name, episodes, split, failures)(
+        policy.actor_params
+    )
+    out = {k: float(v) for k, v in summary.items()}
+    if failures:
+        m = {k: np.asarray(v, np.float64) for k, v in per_episode.items()}
+        out["stalled"] = float(m["stalled"].mean())
+        out["moving"] = float(m["moving"].mean())
+        out["distance_left"] = float(m["distance_left"].sum() / max(m["failed"].sum(), 1))
+    return out
+
+
+def _both_metrics(r: Rollout) -> dict[str, jax.Array]:
+    return {**episode_metrics(r), **failure_metrics(r)}
+
+
+_PROGRAMS: dict[tuple, Callable] = {}
+
+
+def _case_program(policy: Policy, name: str, episodes: int, split: str, failures: bool):
+    """``params -> (Table III means, failure metrics per episode or {})``, jitted, cached."""
+    a = policy.actors
+    arch = (a.kind, a.hidden, a.num_actors, a.log_std_min, a.log_std_max, a.action_range)
+    key = (arch, tuple(sorted(policy.env_fields.items())), name, episodes, split, failures)
+    if key not in _PROGRAMS:
+        base = policy.env_params(CASES[name].num_robots)
+
+        def program(params):
+            controller = policy.with_params(params).controller
+            if not failures:
+                return evaluate_case(controller, name, base, episodes, split), {}
+            m = evaluate_case(controller, name, base, episodes, split, True, _both_metrics)
+            ep = summarize({k: m[k] for k in m if k not in _FAILURE_KEYS})
+            return ep, {k: m[k] for k in _FAILURE_KEYS}
+
+        _PROGRAMS[key] = jax.jit(program)
+    return _PROGRAMS[key]
+
+
+_FAILURE_KEYS = ("stalled", "moving", "distance_left", "failed")
 
 
 def policy_report(policy: Policy, episodes: int = 100, split: str = "test") -> dict:

@@ -545,6 +545,25 @@ def test_compare_validation_scores_every_seed_and_their_mean(run_dir, tmp_path):
         compare_validation.main([str(tmp_path), "--out", str(out)])
 
 
+def test_case_metrics_compiles_once_for_every_seed_and_scores_each_seeds_own_params():
+    from experiments import export_policy as ep
+    from masac_jax.evaluate import CASES, evaluate_case
+
+    pols = [random_policy(seed=s, hidden=(8,)) for s in (0, 1)]
+    before = len(ep._PROGRAMS)
+    got = [ep.case_metrics(p, "random3", 4, "val") for p in pols]
+    assert len(ep._PROGRAMS) == before + 1
+    (program,) = list(ep._PROGRAMS.values())[before:]
+    assert program._cache_size() == 1
+    base = pols[1].env_params(CASES["random3"].num_robots)
+    direct = jax.jit(lambda: evaluate_case(pols[1].controller, "random3", base, 4, "val"))()
+    assert got[1] == {k: float(v) for k, v in direct.items()}
+    assert got[0]["total_reward"] != got[1]["total_reward"]
+    with_failures = ep.case_metrics(pols[1], "random3", 4, "val", failures=True)
+    assert {k: with_failures[k] for k in got[1]} == got[1]
+    assert {"stalled", "moving", "distance_left"} <= set(with_failures)
+
+
 def test_training_curves_table_averages_seeds_and_cases_from_eval_csv(tmp_path):
     from experiments.report import SHIPPED_CURVES, TABLES, _load_sources, training_curves_md
 
