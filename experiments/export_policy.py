@@ -61,8 +61,8 @@ def case_metrics(
     return out
 
 
-def _both_metrics(r: Rollout) -> dict[str, jax.Array]:
-    return {**episode_metrics(r), **failure_metrics(r)}
+def _both_metrics(r: Rollout) -> dict[str, dict[str, jax.Array]]:
+    return {"episode": episode_metrics(r), "failure": failure_metrics(r)}
 
 
 _PROGRAMS: dict[tuple, Callable] = {}
@@ -81,14 +81,10 @@ def _case_program(policy: Policy, name: str, episodes: int, split: str, failures
             if not failures:
                 return evaluate_case(controller, name, base, episodes, split), {}
             m = evaluate_case(controller, name, base, episodes, split, True, _both_metrics)
-            ep = summarize({k: m[k] for k in m if k not in _FAILURE_KEYS})
-            return ep, {k: m[k] for k in _FAILURE_KEYS}
+            return summarize(m["episode"]), m["failure"]
 
         _PROGRAMS[key] = jax.jit(program)
     return _PROGRAMS[key]
-
-
-_FAILURE_KEYS = ("stalled", "moving", "distance_left", "failed")
 
 
 def policy_report(policy: Policy, episodes: int = 100, split: str = "test") -> dict:
