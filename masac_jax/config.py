@@ -374,7 +374,7 @@ PRESETS: dict[str, TrainConfig] = {
         alpha_init=0.01,
         lr_actor=3e-4,
         lr_critic=1e-3,
-        gamma=0.95,
+        gamma=0.97,
         eval_cases=("random3", "random6", "random12"),
         eval_every_chunks=8,
     ),
