@@ -233,6 +233,17 @@ def _check_batch(name: str, x: np.ndarray, tail: tuple[int | None, ...]) -> None
         raise ValueError(f"{name} must be finite (found NaN or inf)")
 
 
+def retry_batch(n: int) -> int:
+    """The batch a retry of ``n`` scenes is padded to: the smallest of 1, 2, 3, 4, 6, 8, 12, ...
+    (powers of two and three quarters of them) that holds ``n``, so that few shapes compile and
+    at most a third of a retry is padding (a power of two alone wastes up to half: 66 scenes run
+    as 96, not 128)."""
+    if n < 1:
+        raise ValueError(f"retry_batch needs n >= 1 scenes, got {n}")
+    top = 1 << (n - 1).bit_length()
+    return top * 3 // 4 if n <= top * 3 // 4 else top
+
+
 def _check_retime(retime: Any) -> tuple[float, ...]:
     try:
         out = tuple(float(x) for x in retime)
@@ -394,7 +405,7 @@ class HybridPlanner:
         for scale in self.retime:
             if todo.size == 0:
                 break
-            bucket = 1 << int(todo.size - 1).bit_length()  # few shapes, few compiles
+            bucket = retry_batch(todo.size)
             idx = np.concatenate([todo, np.full(bucket - todo.size, todo[0])])
             new = self._program("backend", bucket, n, scale)(res.waypoints[idx])
             ok = np.asarray(new["status"].feasible).all(axis=-1)[: todo.size]

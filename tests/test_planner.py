@@ -13,7 +13,7 @@ import qp
 from envs import EnvParams, scenarios
 from masac_jax.baselines.orca import WORLD_TUNED, ORCAController
 from masac_jax.evaluate import episode_metrics, rollout
-from masac_jax.planner import HybridPlanner, PlanResult, hold_at_goal
+from masac_jax.planner import HybridPlanner, PlanResult, hold_at_goal, retry_batch
 
 
 @pytest.fixture(scope="module")
@@ -146,24 +146,37 @@ def _top_speed_turn(accel: float, mirror: bool = False) -> np.ndarray:
     return np.asarray(pts)
 
 
+def test_retry_batch_pads_to_powers_of_two_and_three_quarters_of_them():
+    got = [retry_batch(n) for n in range(1, 14)]
+    assert got == [1, 2, 3, 4, 6, 6, 8, 8, 12, 12, 12, 12, 16]
+    assert retry_batch(66) == 96 and retry_batch(97) == 128
+    assert all(n <= retry_batch(n) < 1.5 * n + 1 for n in range(1, 600))
+    with pytest.raises(ValueError, match="retry_batch needs n >= 1"):
+        retry_batch(0)
+
+
 def test_infeasible_scene_is_stretched_until_drivable(policy, tmp_path):
     """Scenes with no drivable plan on the front-end's timing are planned again, stretched by
-    the first factor of ``retime`` that makes the whole team feasible (three such scenes: a
-    padded sub-batch); a scene no factor helps keeps its unstretched result, flagged; the
-    feasible scene is left exactly as it was; ``retime=()`` keeps the timing and flags."""
+    the first factor of ``retime`` that makes the whole team feasible (five such scenes: a
+    sub-batch padded to six; the last two repeat two others and get their plans); a scene no
+    factor helps keeps its unstretched result, flagged; the feasible scene is left exactly as it
+    was; ``retime=()`` keeps the timing and flags."""
     still = np.broadcast_to([0.6, 0.7], (25, 2))  # a teammate at rest, far away
     jump = _top_speed_turn(0.5)
     jump[16:, 1] += 0.6  # 0.6 m in one step: no factor makes this drivable
-    robot0 = [_top_speed_turn(0.5), _top_speed_turn(1.0), _top_speed_turn(1.0, True), jump]
-    wp = np.stack([np.stack([r, still]) for r in robot0])  # [4 scenes, 2 robots, 25, 2]
+    turns = [_top_speed_turn(1.0), _top_speed_turn(1.0, True)]
+    robot0 = [_top_speed_turn(0.5), *turns, jump, *turns]
+    wp = np.stack([np.stack([r, still]) for r in robot0])  # [6 scenes, 2 robots, 25, 2]
     fixed = HybridPlanner(policy, retime=()).smooth(wp)
-    assert np.asarray(fixed.status.feasible).all(-1).tolist() == [True, False, False, False]
-    assert np.asarray(fixed.time_scale).tolist() == [1.0] * 4
+    assert np.asarray(fixed.status.feasible).all(-1).tolist() == [True] + [False] * 5
+    assert np.asarray(fixed.time_scale).tolist() == [1.0] * 6
     planner = HybridPlanner(policy, retime=(1.1, 1.5))  # two of RETIME's factors: fewer compiles
     res = planner.smooth(wp)
-    assert np.asarray(res.time_scale).tolist() == pytest.approx([1.0, 1.1, 1.1, 1.0])
-    assert np.asarray(res.status.feasible).all(-1).tolist() == [True, True, True, False]
-    np.testing.assert_allclose(res.duration, [2.4, 2.64, 2.64, 2.4], rtol=1e-6)
+    assert np.asarray(res.time_scale).tolist() == pytest.approx([1.0, 1.1, 1.1, 1.0, 1.1, 1.1])
+    assert np.asarray(res.status.feasible).all(-1).tolist() == [True, True, True, False, True, True]
+    np.testing.assert_allclose(res.duration, [2.4, 2.64, 2.64, 2.4, 2.64, 2.64], rtol=1e-6)
+    for b, same in ((4, 1), (5, 2)):  # a repeated scene gets the plan of its first copy
+        np.testing.assert_array_equal(res.trajectory.coeffs[b], res.trajectory.coeffs[same])
     for b in (0, 3):  # untouched: the feasible scene, and the one no factor helps
         np.testing.assert_array_equal(res.trajectory.coeffs[b], fixed.trajectory.coeffs[b])
         np.testing.assert_array_equal(res.status.iterations[b], fixed.status.iterations[b])
