@@ -44,7 +44,7 @@ RETIME = (1.1, 1.25, 1.5)
 PLAN_FORMAT = "masac_jax.PlanResult/1"
 """The ``format`` entry of a file written by ``PlanResult.save``."""
 
-__all__ = ["PLAN_FORMAT", "RETIME", "HybridPlanner", "PlanResult", "hold_at_goal"]
+__all__ = ["PLAN_FORMAT", "RETIME", "HybridPlanner", "PlanResult", "hold_at_goal", "retry_batch"]
 
 
 @struct.dataclass
@@ -238,6 +238,7 @@ def retry_batch(n: int) -> int:
     (powers of two and three quarters of them) that holds ``n``, so that few shapes compile and
     at most a third of a retry is padding (a power of two alone wastes up to half: 66 scenes run
     as 96, not 128)."""
+    n = int(n)
     if n < 1:
         raise ValueError(f"retry_batch needs n >= 1 scenes, got {n}")
     top = 1 << (n - 1).bit_length()

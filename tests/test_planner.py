@@ -175,6 +175,8 @@ def test_infeasible_scene_is_stretched_until_drivable(policy, tmp_path):
     assert np.asarray(res.time_scale).tolist() == pytest.approx([1.0, 1.1, 1.1, 1.0, 1.1, 1.1])
     assert np.asarray(res.status.feasible).all(-1).tolist() == [True, True, True, False, True, True]
     np.testing.assert_allclose(res.duration, [2.4, 2.64, 2.64, 2.4, 2.64, 2.64], rtol=1e-6)
+    retried = {k[1] for k in planner._compiled if k[0] == "backend" and k[3] == 1.1}
+    assert retried == {6}  # the five retried scenes ran padded to six
     for b, same in ((4, 1), (5, 2)):  # a repeated scene gets the plan of its first copy
         np.testing.assert_array_equal(res.trajectory.coeffs[b], res.trajectory.coeffs[same])
     for b in (0, 3):  # untouched: the feasible scene, and the one no factor helps
