@@ -62,20 +62,29 @@ def _scene(args) -> tuple[str, np.ndarray, np.ndarray, float]:
 def _summary(title: str, res: Any, elapsed: float, files: dict[str, Path]) -> str:
     fm = {k: float(v) for k, v in res.frontend.items()}
     bm = res.backend
+    from qp import Reason
+
     n = res.waypoints.shape[0]
+    st = res.status
     lines = [
         f"\n{title}  ({n} robots, planned in {elapsed:.1f} s including compilation)",
         f"  front-end: success {fm['success']:.0f}, collisions {fm['collisions']:.0f}, "
         f"total distance {fm['total_distance']:.3f} m, total time {fm['total_time']:.0f} steps",
         f"  {'robot':>5} {'arrival':>7} {'comfort':>10} {'smooth':>9} {'energy':>9} "
-        f"{'length':>8} {'converged':>9} {'violation':>9}",
+        f"{'length':>8} {'solver':>9} {'feasible':>8} {'safe':>5} {'violation':>9}",
     ]
     for i in range(n):
         arrival = f"{int(res.arrival_step[i])}" if res.reached[i] else "-"
         lines.append(
             f"  {i:>5} {arrival:>7} {bm['cost_comfort'][i]:>10.3e} {bm['cost_smooth'][i]:>9.3f} "
             f"{bm['cost_energy'][i]:>9.3f} {bm['path_length'][i]:>8.3f} "
-            f"{bool(res.status.converged[i])!s:>9} {float(res.status.max_violation[i]):>9.2e}"
+            f"{Reason(int(st.reason[i])).name.lower():>9} {bool(st.feasible[i])!s:>8} "
+            f"{bool(st.safe[i])!s:>5} {float(st.max_violation[i]):>9.2e}"
+        )
+    if not bool(np.all(st.converged)):
+        lines.append(
+            "  solver: max_iter keeps the best feasible point seen when the interior point stops "
+            "short of its tolerance (qp.Reason)"
         )
     lines.append(
         f"  min pairwise distance: waypoints {float(res.min_distance_waypoints):.3f} m, smooth "
