@@ -60,10 +60,10 @@ def _scene(args) -> tuple[str, np.ndarray, np.ndarray, float]:
 
 
 def _summary(title: str, res: Any, elapsed: float, files: dict[str, Path]) -> str:
-    fm = {k: float(v) for k, v in res.frontend.items()}
-    bm = res.backend
     from qp import Reason
 
+    fm = {k: float(v) for k, v in res.frontend.items()}
+    bm = res.backend
     n = res.waypoints.shape[0]
     st = res.status
     lines = [
@@ -81,7 +81,7 @@ def _summary(title: str, res: Any, elapsed: float, files: dict[str, Path]) -> st
             f"{Reason(int(st.reason[i])).name.lower():>9} {bool(st.feasible[i])!s:>8} "
             f"{bool(st.safe[i])!s:>5} {float(st.max_violation[i]):>9.2e}"
         )
-    if not bool(np.all(st.converged)):
+    if bool(np.any(np.asarray(st.reason) == Reason.MAX_ITER)):
         lines.append(
             "  solver: max_iter keeps the best feasible point seen when the interior point stops "
             "short of its tolerance (qp.Reason)"
