@@ -142,6 +142,11 @@ class TrainConfig:
     """Default of ``HParams.gamma`` (paper: not given)."""
     reward_scale: float = 1.0
     """Default of ``HParams.reward_scale`` (paper: "reward scaling", value not given)."""
+    collision_terminal: bool = False
+    """A robot's collision ends its TD target's bootstrap (``algos.common.bootstrap_mask``): the
+    value of a colliding step is its reward alone, so a collision also forfeits the goal reward
+    still to come; the robot drives on in the world (our addition; the paper bootstraps through
+    collisions). With the ``team`` critic, any robot's collision ends the team's bootstrap."""
     grad_clip: float = 0.0
     """Global-norm gradient clip for all networks (0: off)."""
     curriculum_env_steps: int = 0

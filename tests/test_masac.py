@@ -136,6 +136,56 @@ def test_critic_target_bootstraps_truncation_not_termination(critic):
     assert not jnp.allclose(loss(st.target_critic_params, False), loss(other_target, False))
 
 
+def test_bootstrap_mask_stops_only_colliding_active_robots_when_switched_on():
+    from masac_jax.algos.common import bootstrap_mask
+
+    hp = MIXED.default_hparams()
+    batch = make_batch(jax.random.PRNGKey(1), MIXED, b=2)
+    n = batch.active.shape[1]
+    assert n == 5
+    sd = float(hp.env.safe_distance)
+    far = jnp.stack([jnp.arange(n) * 2.0 * sd, jnp.zeros(n)], -1)  # every pair apart
+    near = far.at[1].set(far[0] + jnp.array([0.9 * sd, 0.0]))  # robots 0 and 1 collide
+    near = near.at[3].set(far[2] + jnp.array([0.0, 0.5 * sd]))  # 3 on top of 2, inactive
+    active = jnp.ones((2, n), bool).at[:, 3].set(False)
+    b = batch.replace(
+        next_pos=jnp.stack([far, near]), active=active, terminated=jnp.array([False, False])
+    )
+    want = np.ones((2, n), np.float32)
+    want[1, :2] = 0.0  # only the active colliding pair stops; robot 2 is hit by no active robot
+    np.testing.assert_array_equal(bootstrap_mask(b, hp, True), want)
+    np.testing.assert_array_equal(bootstrap_mask(b, hp, False), np.ones((2, n)))
+    term = b.replace(terminated=jnp.array([True, False]))
+    np.testing.assert_array_equal(bootstrap_mask(term, hp, False)[0], np.zeros(n))
+
+
+@pytest.mark.parametrize("critic", ("knn", "team"))
+def test_collision_terminal_target_ignores_the_next_value_after_a_collision(critic):
+    cfg = dataclasses.replace(TINY, critic=critic)
+    algo, st = init_algo(cfg)
+    batch = make_batch(jax.random.PRNGKey(1))
+    other_target = jax.tree.map(lambda x: x + 0.5, st.target_critic_params)
+    hp = cfg.default_hparams()
+    n = batch.active.shape[1]
+    # Every robot of every world collides: all active robots in one point.
+    piled = batch.replace(
+        next_pos=jnp.zeros_like(batch.next_pos),
+        active=jnp.ones_like(batch.active),
+        terminated=jnp.zeros_like(batch.terminated),
+    )
+    assert n >= 2
+
+    def loss(terminal, target):
+        critic_loss, _, _ = make_losses(algo.actors, _critics(cfg), -2.0, terminal)
+        return critic_loss(
+            st.critic_params, target, st.actor_params, st.log_alpha, piled,
+            jax.random.PRNGKey(2), hp,
+        )[0]  # fmt: skip
+
+    assert jnp.allclose(loss(True, st.target_critic_params), loss(True, other_target))
+    assert not jnp.allclose(loss(False, st.target_critic_params), loss(False, other_target))
+
+
 @pytest.mark.parametrize("critic", LOCAL + ("per_robot",))
 def test_actor_loss_replaces_only_own_action(critic):
     """Robot i's term of the actor loss must not depend on its own stored action (Eq. (9)

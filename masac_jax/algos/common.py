@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from envs.world import pairwise_distance
 from masac_jax.buffer import Transition
 from masac_jax.config import HParams, TrainConfig
 from masac_jax.networks import Actors, Critics
@@ -17,6 +18,7 @@ from masac_jax.networks import Actors, Critics
 __all__ = [
     "Algorithm",
     "adam",
+    "bootstrap_mask",
     "make_actors",
     "make_critics",
     "masked_mean",
@@ -43,6 +45,21 @@ class Algorithm(NamedTuple):
     actor_params: Callable[[Any], Any]
     updates: Callable[[Any], jax.Array]
     actors: Actors
+
+
+def bootstrap_mask(batch: Transition, hp: HParams, collision_terminal: bool) -> jax.Array:
+    """``[B, N]`` 1 where robot i's TD target bootstraps from the next state, 0 where it does not.
+
+    A true terminal (``batch.terminated``) never bootstraps; a time-limit truncation does. With
+    ``collision_terminal`` a robot whose centre ends the step closer than ``safe_distance`` to
+    another active robot (the world's own collision test, ``envs.world.pairwise_distance``) does
+    not bootstrap either: its target is the collision step's reward alone. The robot drives on in
+    the world; only its value stops at the collision."""
+    keep = jnp.broadcast_to(~batch.terminated[:, None], batch.active.shape)
+    if collision_terminal:
+        dist = jax.vmap(pairwise_distance)(batch.next_pos, batch.active)  # [B, N, N]
+        keep = keep & ~jnp.any(dist < hp.env.safe_distance, -1)
+    return keep.astype(jnp.float32)
 
 
 def make_actors(config: TrainConfig, kind: str) -> Actors:

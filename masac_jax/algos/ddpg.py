@@ -22,6 +22,7 @@ from flax import struct
 from masac_jax.algos.common import (
     Algorithm,
     adam,
+    bootstrap_mask,
     init_networks,
     make_actors,
     make_critics,
@@ -97,7 +98,7 @@ def _make(config: TrainConfig, name: str, twin: bool) -> Algorithm:
     def critic_loss(critic_params, state: DDPGState, batch: Transition, key, hp: HParams):
         next_a = target_actions(state, batch.next_obs, key)
         q_next = critics.q(state.target_critic_params, batch.next_critic_input(), next_a)
-        keep = (1.0 - batch.terminated.astype(jnp.float32))[:, None]
+        keep = bootstrap_mask(batch, hp, config.collision_terminal)
         target = batch.reward * hp.reward_scale + hp.gamma * keep * q_next.min(axis=0)
         target = jax.lax.stop_gradient(target)  # [B, N]
         q = critics.q(critic_params, batch.critic_input(), batch.action)  # [H, B, N]

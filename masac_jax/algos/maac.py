@@ -25,6 +25,7 @@ from flax import struct
 from masac_jax.algos.common import (
     Algorithm,
     adam,
+    bootstrap_mask,
     init_networks,
     make_actors,
     make_critics,
@@ -60,13 +61,13 @@ def _sample_score(actors, params, obs, key):
     return jnp.tanh(u), logp
 
 
-def make_maac_losses(actors, critics, samples: int):
+def make_maac_losses(actors, critics, samples: int, collision_terminal: bool = False):
     """``(critic_loss, actor_loss, baseline)`` of MAAC."""
 
     def critic_loss(critic_params, state: MAACState, batch: Transition, key, hp: HParams):
         next_a, next_logp = actors.sample(state.target_actor_params, batch.next_obs, key)
         q_next = critics.q(state.target_critic_params, batch.next_critic_input(), next_a)[0]
-        keep = (1.0 - batch.terminated.astype(jnp.float32))[:, None]
+        keep = bootstrap_mask(batch, hp, collision_terminal)
         soft = q_next - hp.alpha_init * next_logp
         target = jax.lax.stop_gradient(batch.reward * hp.reward_scale + hp.gamma * keep * soft)
         q = critics.q(critic_params, batch.critic_input(), batch.action)[0]
@@ -100,7 +101,9 @@ def make_maac(config: TrainConfig) -> Algorithm:
     """MAAC for ``config`` (``critic`` must be ``attention``)."""
     actors = make_actors(config, "gaussian")
     critics = make_critics(config, heads=1)
-    critic_loss, actor_loss, _ = make_maac_losses(actors, critics, config.maac_action_samples)
+    critic_loss, actor_loss, _ = make_maac_losses(
+        actors, critics, config.maac_action_samples, config.collision_terminal
+    )
     tx_critic = adam(10.0 * config.num_robots)
     tx_actor = adam(config.maac_policy_grad_clip)
     obs_dim = config.obs_dim

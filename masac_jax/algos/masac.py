@@ -24,6 +24,7 @@ from flax import struct
 from masac_jax.algos.common import (
     Algorithm,
     adam,
+    bootstrap_mask,
     init_networks,
     make_actors,
     make_critics,
@@ -52,7 +53,9 @@ class MASACState:
     updates: jax.Array  # [] int32 gradient steps taken
 
 
-def make_losses(actors: Actors, critics: Critics, target_entropy: float):
+def make_losses(
+    actors: Actors, critics: Critics, target_entropy: float, collision_terminal: bool = False
+):
     """Returns ``(critic_loss, actor_loss, alpha_loss)``, each ``(...) -> (loss, aux)``."""
     team = critics.kind == "team"
 
@@ -63,12 +66,12 @@ def make_losses(actors: Actors, critics: Critics, target_entropy: float):
         next_a, next_logp = actors.sample(actor_params, batch.next_obs, key)  # [B,N,2], [B,N]
         q_next = critics.q(target_params, batch.next_critic_input(), next_a).min(axis=0)
         reward = batch.reward * hp.reward_scale  # [B, N]
-        keep = (1.0 - batch.terminated.astype(jnp.float32))[:, None]
+        keep = bootstrap_mask(batch, hp, collision_terminal)  # [B, N]
         if team:  # one value of the summed reward and the summed entropy bonus
             ent = jnp.sum(jnp.where(m, alpha * next_logp, 0.0), -1, keepdims=True)
             soft_v = q_next[:, :1] - ent
             reward = jnp.sum(jnp.where(m, reward, 0.0), -1, keepdims=True)
-            target = reward + hp.gamma * keep * soft_v  # [B, 1]
+            target = reward + hp.gamma * keep.min(-1, keepdims=True) * soft_v  # [B, 1]
             q = critics.q(critic_params, batch.critic_input(), batch.action)[..., :1]
             mask = jnp.ones_like(target, bool)
         else:
@@ -101,7 +104,9 @@ def make_masac(config: TrainConfig) -> Algorithm:
     """MASAC for ``config`` (Algorithm 1)."""
     actors = make_actors(config, "gaussian")
     critics = make_critics(config, heads=2)
-    critic_loss, actor_loss, alpha_loss = make_losses(actors, critics, config.entropy_target)
+    critic_loss, actor_loss, alpha_loss = make_losses(
+        actors, critics, config.entropy_target, config.collision_terminal
+    )
     tx = adam(config.grad_clip)
     tx_alpha = optax.scale_by_adam()
     n = config.num_robots
