@@ -38,8 +38,8 @@
 # Parameters (papermill convention, next cell): `run_dir` is the run to read. The committed
 # outputs come from
 #
-#     python -m experiments.train --preset cpu --gamma 0.95 --env.margin-progress 0 \
-#         --env.num-robots 6 --eval-cases random3 random6 --seeds 2 \
+#     python -m experiments.train --preset cpu --gamma 0.95 --no-collision-terminal \
+#         --env.margin-progress 0 --env.num-robots 6 --eval-cases random3 random6 --seeds 2 \
 #         --alpha-inits 0.01 0.05 0.1 0.2 \
 #         --total-env-steps 300000 --eval-episodes 100 --out runs/alpha_ablation
 #     jupyter execute --inplace experiments/alpha_ablation.ipynb
