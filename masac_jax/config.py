@@ -364,7 +364,7 @@ PRESETS: dict[str, TrainConfig] = {
             observe_neighbor_gap=True,
         ),
         num_envs=16,
-        total_env_steps=300_000,
+        total_env_steps=200_000,
         warmup_env_steps=10_000,
         steps_per_iter=1,
         updates_per_iter=4,
