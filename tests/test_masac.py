@@ -116,24 +116,30 @@ def test_buffer_ring_wraps_and_samples_only_filled_rows():
     assert set(np.unique(s.reward).tolist()) == {2.0, 3.0, 4.0}
 
 
-@pytest.mark.parametrize("critic", LOCAL + ("per_robot", "team"))
-def test_critic_target_bootstraps_truncation_not_termination(critic):
+def _uses_next_value(critic: str, batch, collision_terminal: bool = False) -> bool:
+    """Whether MASAC's critic loss on ``batch`` changes when the target critics change."""
     cfg = dataclasses.replace(TINY, critic=critic)
     algo, st = init_algo(cfg)
-    critic_loss, _, _ = make_losses(algo.actors, _critics(cfg), -2.0)
-    batch = make_batch(jax.random.PRNGKey(1))
+    critic_loss, _, _ = make_losses(algo.actors, _critics(cfg), -2.0, collision_terminal)
     other_target = jax.tree.map(lambda x: x + 0.5, st.target_critic_params)
     hp = cfg.default_hparams()
 
-    def loss(target, terminated):
-        b = batch.replace(terminated=jnp.full_like(batch.terminated, terminated))
+    def loss(target):
         return critic_loss(
-            st.critic_params, target, st.actor_params, st.log_alpha, b, jax.random.PRNGKey(2), hp
-        )[0]
+            st.critic_params, target, st.actor_params, st.log_alpha, batch,
+            jax.random.PRNGKey(2), hp,
+        )[0]  # fmt: skip
 
+    return not bool(jnp.allclose(loss(st.target_critic_params), loss(other_target)))
+
+
+@pytest.mark.parametrize("critic", LOCAL + ("per_robot", "team"))
+def test_critic_target_bootstraps_truncation_not_termination(critic):
+    batch = make_batch(jax.random.PRNGKey(1))
+    ended = lambda terminated: batch.replace(terminated=jnp.full_like(batch.terminated, terminated))
     # A true terminal ignores the next state's value; a truncation (terminated False) uses it.
-    assert jnp.allclose(loss(st.target_critic_params, True), loss(other_target, True))
-    assert not jnp.allclose(loss(st.target_critic_params, False), loss(other_target, False))
+    assert not _uses_next_value(critic, ended(True))
+    assert _uses_next_value(critic, ended(False))
 
 
 def test_bootstrap_mask_stops_only_colliding_active_robots_when_switched_on():
@@ -161,29 +167,16 @@ def test_bootstrap_mask_stops_only_colliding_active_robots_when_switched_on():
 
 @pytest.mark.parametrize("critic", ("knn", "team"))
 def test_collision_terminal_target_ignores_the_next_value_after_a_collision(critic):
-    cfg = dataclasses.replace(TINY, critic=critic)
-    algo, st = init_algo(cfg)
     batch = make_batch(jax.random.PRNGKey(1))
-    other_target = jax.tree.map(lambda x: x + 0.5, st.target_critic_params)
-    hp = cfg.default_hparams()
-    n = batch.active.shape[1]
+    assert batch.active.shape[1] >= 2
     # Every robot of every world collides: all active robots in one point.
     piled = batch.replace(
         next_pos=jnp.zeros_like(batch.next_pos),
         active=jnp.ones_like(batch.active),
         terminated=jnp.zeros_like(batch.terminated),
     )
-    assert n >= 2
-
-    def loss(terminal, target):
-        critic_loss, _, _ = make_losses(algo.actors, _critics(cfg), -2.0, terminal)
-        return critic_loss(
-            st.critic_params, target, st.actor_params, st.log_alpha, piled,
-            jax.random.PRNGKey(2), hp,
-        )[0]  # fmt: skip
-
-    assert jnp.allclose(loss(True, st.target_critic_params), loss(True, other_target))
-    assert not jnp.allclose(loss(False, st.target_critic_params), loss(False, other_target))
+    assert not _uses_next_value(critic, piled, collision_terminal=True)
+    assert _uses_next_value(critic, piled, collision_terminal=False)
 
 
 @pytest.mark.parametrize("critic", LOCAL + ("per_robot",))
