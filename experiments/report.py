@@ -531,7 +531,8 @@ def failures_md(res: dict[str, Any]) -> str:
 
 
 SHIPPED_CURVES = (
-    ("ct3", "`cpu` preset (`runs/ct3`, shipped)"),
+    ("ctg99long", "`cpu` preset (`runs/ctg99long`, shipped)"),
+    ("ct3", "discount 0.97 (`runs/ct3`)"),
     ("g97long", "bootstrap through collisions, 500k (`runs/g97long`)"),
     ("ar125long", "gamma 0.95 (`runs/ar125long`)"),
     ("s12x3", "`action_range=1`, 300k (`runs/s12x3`)"),

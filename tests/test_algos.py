@@ -204,7 +204,7 @@ def test_learner_learns_two_robot_task_with_interaction(name):
         critic_hidden=(64, 64),
         batch_size=64,
         buffer_size=50_000,
-        gamma=0.95,  # the discount LEARN_BUDGET was measured at (the preset's is 0.97)
+        gamma=0.95,  # the discount LEARN_BUDGET was measured at (the preset's is 0.99)
         collision_terminal=False,  # as LEARN_BUDGET was measured (the preset's is True)
         total_env_steps=LEARN_BUDGET[name],
         warmup_env_steps=2_000,

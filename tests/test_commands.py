@@ -44,7 +44,7 @@ LONG = {
     "python -m experiments.bench_qp --batches --segments 50 100 200": (
         "a benchmark (about 3 min); the script is run small in test_bench_qp_runs_small"
     ),
-    "python -m experiments.evaluate --runs runs/ct3 --out docs/results/evaluate": (
+    "python -m experiments.evaluate --runs runs/ctg99long --out docs/results/evaluate": (
         "regenerates the committed results from the shipped MASAC's training run (about 9 "
         "min); the quick evaluation is tested in test_experiments.py"
     ),
