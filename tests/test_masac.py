@@ -65,6 +65,22 @@ def test_default_preset_is_mixed_team_and_local():
     assert np.isfinite(p.env.sensing_radius)
 
 
+def test_default_preset_is_the_shipped_runs_config_but_for_its_length():
+    """The docs' claim: the shipped policy's run is the `cpu` preset, trained past the preset's
+    end, and the preset's last chunk is the checkpoint that was shipped."""
+    import json
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    info = json.loads((root / "masac_jax" / "pretrained" / "policy.json").read_text())["info"]
+    stem = Path(info["run_dir"]).name
+    saved = json.loads((root / "docs" / "results" / "training" / f"{stem}_config.json").read_text())
+    run = config_from_dict(saved["config"])
+    preset = PRESETS["cpu"]
+    assert dataclasses.replace(run, total_env_steps=preset.total_env_steps) == preset
+    assert preset.num_chunks == info["chunk"]
+
+
 def test_config_roundtrip_and_validation():
     for cfg in PRESETS.values():
         assert config_from_dict(config_to_dict(cfg)) == cfg
