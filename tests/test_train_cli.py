@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 
 from experiments import train as train_cli
+from masac_jax.config import PRESETS
 from masac_jax.policy import load_policies, load_policy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -273,8 +274,6 @@ def _flag_values(obj, prefix: str = ""):
 
 
 def test_every_config_field_is_settable_from_the_command_line():
-    from masac_jax.config import PRESETS
-
     cases = list(_flag_values(PRESETS["cpu"]))
     assert len(cases) > 40
     for args, name, want in cases:
@@ -366,10 +365,16 @@ def two_devices(tmp_path_factory) -> Path:
 
 def test_sharded_over_two_devices_equals_single_device(two_devices, straight_run):
     """One device runs the 2 seeds as one batch (the straight run), two devices one seed each:
-    XLA may order the batched float operations differently, hence the tolerance."""
+    XLA may order the batched float operations differently, hence the tolerance. Adam's
+    normalized step can turn a rounding-level gradient difference on a weight whose gradient is
+    near zero into up to one learning rate per update (measured: 3.6e-5 after the tiny run's 40
+    updates at the discount 0.99), so the tolerance is one step at the actor's rate; a wrong
+    sharding (seeds swapped, keys mixed) moves the weights by tenths."""
     one, _ = straight_run
+    step = PRESETS["cpu"].lr_actor
     for a, b in zip(_actors(one, 2), _actors(two_devices, 2), strict=True):
-        assert _close(a, b, atol=1e-5)
+        assert _close(a, b, atol=step)
+    assert not _close(*_actors(one, 2), atol=100 * step)  # the two seeds really differ
 
 
 def _free_port() -> int:
