@@ -45,7 +45,7 @@ LONG = {
         "a benchmark (about 3 min); the script is run small in test_bench_qp_runs_small"
     ),
     "python -m experiments.evaluate --runs runs/ctg99long --out docs/results/evaluate": (
-        "regenerates the committed results from the shipped MASAC's training run (about 9 "
+        "regenerates the committed results from the shipped MASAC's training run (7 to 9 "
         "min); the quick evaluation is tested in test_experiments.py"
     ),
 }
