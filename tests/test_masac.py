@@ -71,10 +71,11 @@ def test_default_preset_is_the_shipped_runs_config_but_for_its_length():
     import json
     from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1]
-    info = json.loads((root / "masac_jax" / "pretrained" / "policy.json").read_text())["info"]
-    stem = Path(info["run_dir"]).name
-    saved = json.loads((root / "docs" / "results" / "training" / f"{stem}_config.json").read_text())
+    from masac_jax.policy import load_pretrained
+
+    info = load_pretrained().info
+    training = Path(__file__).resolve().parents[1] / "docs" / "results" / "training"
+    saved = json.loads((training / f"{Path(info['run_dir']).name}_config.json").read_text())
     run = config_from_dict(saved["config"])
     preset = PRESETS["cpu"]
     assert dataclasses.replace(run, total_env_steps=preset.total_env_steps) == preset
