@@ -138,6 +138,11 @@ class TrainConfig:
     """Default of ``HParams.lr_critic`` (paper: 1e-3)."""
     lr_alpha: float = 1e-3
     """Default of ``HParams.lr_alpha`` (paper: not given)."""
+    lr_final_fraction: float = 1.0
+    """The actors' and critics' learning rates fall linearly over the run's ``total_updates``
+    from their value to this fraction of it, and stay there (``algos.common.lr_factor``; 1: a
+    constant rate, the paper's reading; our addition). The temperature's rate stays constant.
+    In ``(0, 1]``; a resume with a longer ``total_env_steps`` stretches the schedule."""
     gamma: float = 0.99
     """Default of ``HParams.gamma`` (paper: not given)."""
     reward_scale: float = 1.0
@@ -190,6 +195,11 @@ class TrainConfig:
         learn = max(0, self.total_env_steps - self.warmup_env_steps)
         iters = math.ceil(learn / self.env_steps_per_iter)
         return math.ceil(iters / self.iters_per_chunk) * self.iters_per_chunk
+
+    @property
+    def total_updates(self) -> int:
+        """Gradient updates of the whole run (the length of the learning-rate schedule)."""
+        return self.num_iters * self.updates_per_iter
 
     @property
     def num_chunks(self) -> int:
@@ -312,6 +322,7 @@ class TrainConfig:
             "lr_actor": (self.lr_actor > 0, "> 0"),
             "lr_critic": (self.lr_critic > 0, "> 0"),
             "lr_alpha": (self.lr_alpha >= 0, ">= 0"),
+            "lr_final_fraction": (0 < self.lr_final_fraction <= 1, "in (0, 1]"),
             "gamma": (0 <= self.gamma < 1, "in [0, 1)"),
             "reward_scale": (self.reward_scale > 0, "> 0"),
             "grad_clip": (self.grad_clip >= 0, ">= 0"),

@@ -11,7 +11,7 @@ import pytest
 from configs import OPTIMIZED, TINY, allclose, make_batch
 
 from masac_jax.algos import ALGORITHMS, learner_config, make_algorithm
-from masac_jax.algos.common import make_critics
+from masac_jax.algos.common import lr_factor, make_critics
 from masac_jax.algos.ddpg import exploration_std, smooth_actions
 from masac_jax.algos.maac import make_maac_losses
 from masac_jax.config import PRESETS
@@ -109,6 +109,50 @@ def test_exploration_noise_schedule_decays_linearly():
     assert float(exploration_std(cfg, jnp.int32(0))) == pytest.approx(0.4)
     assert float(exploration_std(cfg, jnp.int32(total // 2))) == pytest.approx(0.25, abs=1e-3)
     assert float(exploration_std(cfg, jnp.int32(10 * total))) == pytest.approx(0.1)
+
+
+def test_learning_rate_schedule_falls_linearly_and_rejects_bad_fractions():
+    cfg = dataclasses.replace(TINY, lr_final_fraction=0.2)
+    total = cfg.total_updates
+    assert total == cfg.num_iters * cfg.updates_per_iter > 0
+    assert float(lr_factor(cfg, jnp.int32(0))) == pytest.approx(1.0)
+    assert float(lr_factor(cfg, jnp.int32(total // 2))) == pytest.approx(0.6, abs=0.05)
+    assert float(lr_factor(cfg, jnp.int32(10 * total))) == pytest.approx(0.2)
+    assert float(lr_factor(TINY, jnp.int32(10 * total))) == 1.0
+    for bad in (0.0, -0.5, 1.5, float("nan")):
+        with pytest.raises(ValueError, match=r"lr_final_fraction must be in \(0, 1\]"):
+            dataclasses.replace(TINY, lr_final_fraction=bad).validate()
+
+
+@pytest.mark.parametrize("name", ["masac", "maddpg", "maac"])
+def test_learning_rate_schedule_scales_every_network_step(name):
+    """At the end of the schedule an update moves the critic by exactly ``lr_final_fraction``
+    times the constant-rate step (Adam's direction does not depend on the rate) and the actor by
+    that share of its step size; MASAC's temperature keeps its constant rate."""
+    extra = {} if name == "masac" else dict(BASELINES[name], policy_delay=1)
+    steps = {}
+    for frac in (1.0, 0.25):
+        cfg = dataclasses.replace(TINY, lr_final_fraction=frac, **extra)
+        algo = make_algorithm(cfg)
+        hp = cfg.default_hparams()
+        st = jax.jit(algo.init)(jax.random.PRNGKey(0), hp)
+        st = st.replace(updates=jnp.int32(cfg.total_updates))
+        new, _ = jax.jit(algo.update)(
+            st, make_batch(jax.random.PRNGKey(1)), jax.random.PRNGKey(2), hp
+        )
+        steps[frac] = jax.tree.map(lambda a, b: np.asarray(a) - np.asarray(b), new, st)
+    full, part = steps[1.0].critic_params, steps[0.25].critic_params
+    assert not allclose(full, jax.tree.map(np.zeros_like, full), atol=1e-7)
+    assert allclose(part, jax.tree.map(lambda x: 0.25 * x, full), atol=1e-7)
+
+    def size(tree):
+        return sum(float(np.abs(x).sum()) for x in jax.tree.leaves(tree))
+
+    # the actor's gradient is taken on the updated critic, so only its step size is comparable
+    ratio = size(steps[0.25].actor_params) / size(steps[1.0].actor_params)
+    assert ratio == pytest.approx(0.25, rel=0.02)
+    if name == "masac":
+        assert allclose(steps[0.25].log_alpha, steps[1.0].log_alpha, atol=1e-7)
 
 
 def test_maac_counterfactual_baseline_marginalizes_own_action():

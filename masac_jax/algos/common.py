@@ -109,6 +109,15 @@ def adam(grad_clip: float) -> optax.GradientTransformation:
     return optax.chain(*parts, optax.scale_by_adam())
 
 
+def lr_factor(config: TrainConfig, updates: jax.Array) -> jax.Array:
+    """Learning-rate multiplier after ``updates`` gradient updates: linear from 1 to
+    ``config.lr_final_fraction`` over ``config.total_updates``, then constant."""
+    if config.lr_final_fraction == 1.0:
+        return jnp.ones((), jnp.float32)
+    done = jnp.minimum(updates.astype(jnp.float32) / max(config.total_updates, 1), 1.0)
+    return 1.0 - (1.0 - config.lr_final_fraction) * done
+
+
 def sgd_step(tx, grads, opt_state, params, lr):
     updates, opt_state = tx.update(grads, opt_state, params)
     params = jax.tree.map(lambda p, u: p - lr * u, params, updates)

@@ -24,6 +24,7 @@ from masac_jax.algos.common import (
     adam,
     bootstrap_mask,
     init_networks,
+    lr_factor,
     make_actors,
     make_critics,
     masked_mean,
@@ -112,17 +113,18 @@ def _make(config: TrainConfig, name: str, twin: bool) -> Algorithm:
         return -masked_mean(q, batch.active)
 
     def update(state: DDPGState, batch: Transition, key: jax.Array, hp: HParams):
+        lr = lr_factor(config, state.updates)
         (_, aux), g = jax.value_and_grad(critic_loss, has_aux=True)(
             state.critic_params, state, batch, key, hp
         )
         critic_params, critic_opt = sgd_step(
-            tx, g, state.critic_opt, state.critic_params, hp.lr_critic
+            tx, g, state.critic_opt, state.critic_params, lr * hp.lr_critic
         )
 
         def actor_step(_):
             loss, ga = jax.value_and_grad(actor_loss)(state.actor_params, critic_params, batch)
             actor_params, actor_opt = sgd_step(
-                tx, ga, state.actor_opt, state.actor_params, hp.lr_actor
+                tx, ga, state.actor_opt, state.actor_params, lr * hp.lr_actor
             )
             targets = (
                 polyak(actor_params, state.target_actor_params, config.tau),

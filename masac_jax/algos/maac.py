@@ -27,6 +27,7 @@ from masac_jax.algos.common import (
     adam,
     bootstrap_mask,
     init_networks,
+    lr_factor,
     make_actors,
     make_critics,
     masked_mean,
@@ -123,18 +124,19 @@ def make_maac(config: TrainConfig) -> Algorithm:
     explore = soft_explore(actors)
 
     def update(state: MAACState, batch: Transition, key: jax.Array, hp: HParams):
+        lr = lr_factor(config, state.updates)
         kc, ka = jax.random.split(key)
         (_, c_aux), gc = jax.value_and_grad(critic_loss, has_aux=True)(
             state.critic_params, state, batch, kc, hp
         )
         critic_params, critic_opt = sgd_step(
-            tx_critic, gc, state.critic_opt, state.critic_params, hp.lr_critic
+            tx_critic, gc, state.critic_opt, state.critic_params, lr * hp.lr_critic
         )
         (_, a_aux), ga = jax.value_and_grad(actor_loss, has_aux=True)(
             state.actor_params, critic_params, batch, ka, hp
         )
         actor_params, actor_opt = sgd_step(
-            tx_actor, ga, state.actor_opt, state.actor_params, hp.lr_actor
+            tx_actor, ga, state.actor_opt, state.actor_params, lr * hp.lr_actor
         )
         new = MAACState(
             actor_params=actor_params,

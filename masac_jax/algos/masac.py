@@ -26,6 +26,7 @@ from masac_jax.algos.common import (
     adam,
     bootstrap_mask,
     init_networks,
+    lr_factor,
     make_actors,
     make_critics,
     masked_mean,
@@ -129,6 +130,7 @@ def make_masac(config: TrainConfig) -> Algorithm:
     explore = soft_explore(actors)
 
     def update(state: MASACState, batch: Transition, key: jax.Array, hp: HParams):
+        lr = lr_factor(config, state.updates)
         kc, ka = jax.random.split(key)
         (_, c_aux), c_grad = jax.value_and_grad(critic_loss, has_aux=True)(
             state.critic_params,
@@ -140,7 +142,7 @@ def make_masac(config: TrainConfig) -> Algorithm:
             hp,
         )
         critic_params, critic_opt = sgd_step(
-            tx, c_grad, state.critic_opt, state.critic_params, hp.lr_critic
+            tx, c_grad, state.critic_opt, state.critic_params, lr * hp.lr_critic
         )
 
         def actor_and_alpha(_):
@@ -148,7 +150,7 @@ def make_masac(config: TrainConfig) -> Algorithm:
                 state.actor_params, critic_params, state.log_alpha, batch, ka
             )
             actor_params, actor_opt = sgd_step(
-                tx, a_grad, state.actor_opt, state.actor_params, hp.lr_actor
+                tx, a_grad, state.actor_opt, state.actor_params, lr * hp.lr_actor
             )
             (_, l_aux), l_grad = jax.value_and_grad(alpha_loss, has_aux=True)(
                 state.log_alpha, a_aux["logp"], batch.active
