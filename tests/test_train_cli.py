@@ -368,10 +368,11 @@ def test_sharded_over_two_devices_equals_single_device(two_devices, straight_run
     XLA may order the batched float operations differently, hence the tolerance. Adam's
     normalized step can turn a rounding-level gradient difference on a weight whose gradient is
     near zero into up to one learning rate per update (measured: 3.6e-5 after the tiny run's 40
-    updates at the discount 0.99), so the tolerance is one step at the actor's rate; a wrong
-    sharding (seeds swapped, keys mixed) moves the weights by tenths."""
+    updates at the discount 0.99), so the tolerance is one step at the run's own actor rate (from
+    its ``config.json``); a wrong sharding (seeds swapped, keys mixed) moves the weights by
+    tenths."""
     one = _actors(straight_run[0], 2)
-    step = PRESETS["cpu"].lr_actor
+    step = json.loads((two_devices / "config.json").read_text())["config"]["lr_actor"]
     for a, b in zip(one, _actors(two_devices, 2), strict=True):
         assert _close(a, b, atol=step)
     assert not _close(*one, atol=100 * step)  # the two seeds really differ
