@@ -54,6 +54,12 @@ class EnvParams:
     ``h = sqrt(n / density) / 2``. 0 and 0: the fixed ``arena_half_size``."""
     density_max: float = 0.0
     """Upper end of the per-episode density range (0: no density range)."""
+    mirror_fraction: float = 0.0
+    """Share of the training scenes (``reset``) that are *mirror* scenes: the random starts, and
+    each robot's goal its start reflected across the x axis, the y axis or a diagonal (one of the
+    four, uniform), so that streams of robots meet head-on and cross in the middle as in
+    ``one_sided`` and ``bilateral`` (our addition; 0: every scene ``random``). The goals keep the
+    starts' pairwise distances and stay inside the square arena."""
     dt: float = 0.1
     """Integration step in seconds (one front-end waypoint per step)."""
     damping: float = 0.25
@@ -236,6 +242,7 @@ def validate_params(params: EnvParams) -> None:
     ):
         check(name, np.isfinite, "finite")
     check("margin_progress", lambda v: (v >= 0) & (v <= 1), "in [0, 1]")
+    check("mirror_fraction", lambda v: (v >= 0) & (v <= 1), "in [0, 1]")
     for name in ("density_min", "density_max"):
         check(name, lambda v: np.isfinite(v) & (v >= 0), ">= 0 and finite")
     names = ("density_min", "density_max", "safe_distance", "arena_half_size")
@@ -390,9 +397,9 @@ class MultiRobotEnv:
     def sample_scene(
         self, key: jax.Array, params: EnvParams
     ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
-        """A ``random`` scene of the training distribution: ``starts, goals [N, 2]``, the active
-        mask ``[N]`` (the first ``n`` slots, ``n`` uniform in ``team_range``) and the arena ``h``.
-        """
+        """A scene of the training distribution: ``starts, goals [N, 2]``, the active mask
+        ``[N]`` (the first ``n`` slots, ``n`` uniform in ``team_range``) and the arena ``h``; a
+        ``random`` scene, or with probability ``mirror_fraction`` its mirror scene."""
         k_team, k_scene = jax.random.split(key)
         lo, hi = params.team_range
         n_slots = params.num_robots
@@ -404,6 +411,14 @@ class MultiRobotEnv:
         h = h.astype(jnp.float32)
         active = jnp.arange(n_slots) < n
         starts, goals = _scen.random(k_scene, n_slots, h, params.safe_distance, active=active)
+        # its own stream (fold_in): with mirror_fraction = 0 the scenes are the random ones
+        u_m = jax.random.uniform(jax.random.fold_in(key, 1), (2,))
+        line = jnp.minimum(jnp.floor(u_m[1] * 4), 3) * (jnp.pi / 4)  # x axis, diagonal, y, ...
+        c, s = jnp.cos(2 * line), jnp.sin(2 * line)
+        # the reflection across that line; its entries are exactly 0 or +-1 once rounded
+        reflect = jnp.round(jnp.stack([jnp.stack([c, s]), jnp.stack([s, -c])]))
+        use = (u_m[0] < params.mirror_fraction) & active[:, None]
+        goals = jnp.where(use, starts @ reflect.T, goals)
         return starts, goals, active, h
 
     def reset(self, key: jax.Array, params: EnvParams) -> tuple[jax.Array, EnvState]:

@@ -474,6 +474,37 @@ def test_random_scenes_are_uniform_and_deterministic():
     assert_trees_equal((starts, goals), random_scenes(3, 1.0))
 
 
+def test_mirror_scenes_reflect_the_starts_and_leave_random_scenes_unchanged():
+    """``mirror_fraction``: about that share of the training scenes has every active goal its
+    start reflected across one of the four symmetry lines of the square (so the goals keep the
+    starts' distances and the arena), all four lines occur, and at 0 the scenes are exactly the
+    random ones (the mirror draw has its own key stream)."""
+    base = EnvParams(num_robots=8, min_team_size=2, density_min=0.75, density_max=1.75)
+    draw = jax.jit(jax.vmap(ENV.sample_scene, in_axes=(0, None)))
+    keys = jax.random.split(jax.random.PRNGKey(3), 400)
+    plain = draw(keys, base)
+    mixed = draw(keys, base.replace(mirror_fraction=0.5))
+    np.testing.assert_array_equal(plain[0], mixed[0])  # same starts, teams and arenas
+    np.testing.assert_array_equal(plain[2], mixed[2])
+    starts, goals, active, h = (np.asarray(a) for a in mixed)
+    lines = [np.diag([1.0, -1.0]), np.diag([-1.0, 1.0]), np.eye(2)[::-1], -np.eye(2)[::-1]]
+    seen, mirrored = set(), 0
+    for i in range(len(keys)):
+        a = active[i]
+        if np.array_equal(goals[i], np.asarray(plain[1])[i]):
+            continue
+        mirrored += 1
+        hits = [k for k, m in enumerate(lines) if np.allclose(goals[i][a], starts[i][a] @ m.T)]
+        assert len(hits) >= 1
+        seen.add(hits[0])
+        assert np.abs(goals[i][a]).max() <= h[i] + 1e-6
+        assert min_pair_distance(goals[i], a).min() >= 0.3 - 1e-5
+        np.testing.assert_array_equal(goals[i][~a], np.asarray(plain[1])[i][~a])
+    assert 0.4 < mirrored / len(keys) < 0.6 and seen == {0, 1, 2, 3}
+    with pytest.raises(ValueError, match=r"mirror_fraction must be in \[0, 1\]"):
+        ENV.reset(keys[0], base.replace(mirror_fraction=1.5))
+
+
 def test_random_partial_team_separates_only_the_active_robots():
     active = np.array([1, 1, 1, 0, 0, 0, 0, 0], bool)
     half = smallest_accepted_half(3)  # sized for the 3 active robots, not the 8 slots
