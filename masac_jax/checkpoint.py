@@ -20,6 +20,8 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 
+from masac_jax.config import canonical_config_dict
+
 __all__ = ["Checkpointer", "config_mismatch", "RESUMABLE_FIELDS"]
 
 # Fields that may change between a run and its resumption.
@@ -131,7 +133,8 @@ class Checkpointer:
             except Exception as err:  # unreadable: fall back to an older checkpoint
                 skip(s, "unreadable", err)
                 continue
-            diff = config_mismatch(saved.get("config", {}), meta["config"])
+            stored = saved.get("config")
+            diff = config_mismatch(canonical_config_dict(stored) if stored else {}, meta["config"])
             if saved.get("num_seeds") != meta["num_seeds"]:
                 diff.append(
                     f"num_seeds (checkpoint: {saved.get('num_seeds')}, now: {meta['num_seeds']})"

@@ -23,6 +23,7 @@ __all__ = [
     "HParams",
     "PRESETS",
     "TrainConfig",
+    "canonical_config_dict",
     "config_from_dict",
     "config_to_dict",
 ]
@@ -142,7 +143,8 @@ class TrainConfig:
     """The actors' and critics' learning rates fall linearly over the run's ``total_updates``
     from their value to this fraction of it, and stay there (``algos.common.lr_factor``; 1: a
     constant rate, the paper's reading; our addition). The temperature's rate stays constant.
-    In ``(0, 1]``; a resume with a longer ``total_env_steps`` stretches the schedule."""
+    In ``(0, 1]``. A resume with a longer ``total_env_steps`` lays the schedule over the new
+    length, so the rate rises back to where the longer schedule has it."""
     gamma: float = 0.99
     """Default of ``HParams.gamma`` (paper: not given)."""
     reward_scale: float = 1.0
@@ -344,6 +346,13 @@ def config_to_dict(config: TrainConfig) -> dict[str, Any]:
     d = {f.name: getattr(config, f.name) for f in dataclasses.fields(config) if f.name != "env"}
     d["env"] = {f.name: getattr(config.env, f.name) for f in dataclasses.fields(config.env)}
     return json.loads(json.dumps(d, default=float, allow_nan=True))
+
+
+def canonical_config_dict(d: dict[str, Any]) -> dict[str, Any]:
+    """A stored config dict with every field added since it was written at its default: a new
+    field's default is the behaviour the older code had, so an older run compares equal to the
+    same run described by today's fields (what a ``--resume`` check needs)."""
+    return config_to_dict(config_from_dict(d))
 
 
 def config_from_dict(d: dict[str, Any]) -> TrainConfig:

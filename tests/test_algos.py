@@ -116,7 +116,7 @@ def test_learning_rate_schedule_falls_linearly_and_rejects_bad_fractions():
     total = cfg.total_updates
     assert total == cfg.num_iters * cfg.updates_per_iter > 0
     assert float(lr_factor(cfg, jnp.int32(0))) == pytest.approx(1.0)
-    assert float(lr_factor(cfg, jnp.int32(total // 2))) == pytest.approx(0.6, abs=0.05)
+    assert float(lr_factor(cfg, jnp.int32(total // 2))) == pytest.approx(0.6, abs=1e-6)
     assert float(lr_factor(cfg, jnp.int32(10 * total))) == pytest.approx(0.2)
     assert float(lr_factor(TINY, jnp.int32(10 * total))) == 1.0
     for bad in (0.0, -0.5, 1.5, float("nan")):

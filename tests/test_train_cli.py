@@ -127,6 +127,24 @@ def test_killed_and_resumed_equals_uninterrupted(straight_run, tmp_path):
     assert len(rows) == 1 + 4 * 2  # no duplicated chunks after resume
 
 
+def test_resume_accepts_a_run_written_before_later_fields_existed(straight_run, tmp_path):
+    """A run directory whose ``config.json`` lacks fields added since (here the learning-rate
+    schedule and the mirror scenes, whose defaults are the older behaviour) resumes, and equals
+    the uninterrupted run; a field that really differs is still refused."""
+    out, _ = straight_run
+    part = tmp_path / "old"
+    _cli(part, "--max-chunks", "2")
+    path = part / "config.json"
+    meta = json.loads(path.read_text())
+    del meta["config"]["lr_final_fraction"], meta["config"]["env"]["mirror_fraction"]
+    path.write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"lr_final_fraction \(config.json: 1.0, now: 0.5\)"):
+        train_cli.main(["--resume", "--out", str(part), "--lr-final-fraction", "0.5"])
+    train_cli.main(["--resume", "--out", str(part), "--no-progress"])
+    for a, b in zip(_actors(out, 2), _actors(part, 2), strict=True):
+        assert _identical(a, b)
+
+
 def test_resume_past_a_corrupt_checkpoint_completes_bit_identical(straight_run, tmp_path):
     """Stopped after 3 checkpoints, the newest truncated: resume falls back to step 2, moves step
     3 aside for inspection, trains chunks 3 and 4 again (writing step 3 anew) and ends with the
