@@ -33,6 +33,12 @@ __all__ = [
 ]
 
 OBS_MODES = ("relative", "paper")
+MIRRORS = np.array(
+    [[[1, 0], [0, -1]], [[0, 1], [1, 0]], [[-1, 0], [0, 1]], [[0, -1], [-1, 0]]], np.float32
+)
+"""The reflections of a mirror scene (``EnvParams.mirror_fraction``), ``[4, 2, 2]``: across the
+x axis, the diagonal y = x, the y axis and the diagonal y = -x, the square arena's symmetry
+lines."""
 
 
 @struct.dataclass
@@ -413,10 +419,7 @@ class MultiRobotEnv:
         starts, goals = _scen.random(k_scene, n_slots, h, params.safe_distance, active=active)
         # its own stream (fold_in): with mirror_fraction = 0 the scenes are the random ones
         u_m = jax.random.uniform(jax.random.fold_in(key, 1), (2,))
-        line = jnp.minimum(jnp.floor(u_m[1] * 4), 3) * (jnp.pi / 4)  # x axis, diagonal, y, ...
-        c, s = jnp.cos(2 * line), jnp.sin(2 * line)
-        # the reflection across that line; its entries are exactly 0 or +-1 once rounded
-        reflect = jnp.round(jnp.stack([jnp.stack([c, s]), jnp.stack([s, -c])]))
+        reflect = jnp.asarray(MIRRORS)[jnp.minimum(jnp.floor(u_m[1] * 4).astype(jnp.int32), 3)]
         use = (u_m[0] < params.mirror_fraction) & active[:, None]
         goals = jnp.where(use, starts @ reflect.T, goals)
         return starts, goals, active, h

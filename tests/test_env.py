@@ -487,11 +487,12 @@ def test_mirror_scenes_reflect_the_starts_and_leave_random_scenes_unchanged():
     np.testing.assert_array_equal(plain[0], mixed[0])  # same starts, teams and arenas
     np.testing.assert_array_equal(plain[2], mixed[2])
     starts, goals, active, h = (np.asarray(a) for a in mixed)
+    random_goals = np.asarray(plain[1])
     lines = [np.diag([1.0, -1.0]), np.diag([-1.0, 1.0]), np.eye(2)[::-1], -np.eye(2)[::-1]]
     seen, mirrored = set(), 0
     for i in range(len(keys)):
         a = active[i]
-        if np.array_equal(goals[i], np.asarray(plain[1])[i]):
+        if np.array_equal(goals[i], random_goals[i]):
             continue
         mirrored += 1
         hits = [k for k, m in enumerate(lines) if np.allclose(goals[i][a], starts[i][a] @ m.T)]
@@ -499,7 +500,7 @@ def test_mirror_scenes_reflect_the_starts_and_leave_random_scenes_unchanged():
         seen.add(hits[0])
         assert np.abs(goals[i][a]).max() <= h[i] + 1e-6
         assert min_pair_distance(goals[i], a).min() >= 0.3 - 1e-5
-        np.testing.assert_array_equal(goals[i][~a], np.asarray(plain[1])[i][~a])
+        np.testing.assert_array_equal(goals[i][~a], random_goals[i][~a])
     assert 0.4 < mirrored / len(keys) < 0.6 and seen == {0, 1, 2, 3}
     with pytest.raises(ValueError, match=r"mirror_fraction must be in \[0, 1\]"):
         ENV.reset(keys[0], base.replace(mirror_fraction=1.5))
