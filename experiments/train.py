@@ -30,13 +30,7 @@ import tyro
 
 from experiments._cli import command
 from experiments.logs import read_rows, truncate_rows, write_rows
-from masac_jax.config import (
-    PRESETS,
-    TrainConfig,
-    canonical_config_dict,
-    config_from_dict,
-    config_to_dict,
-)
+from masac_jax.config import PRESETS, TrainConfig, config_from_dict, config_to_dict
 
 __all__ = ["RunOptions", "RunResult", "cli", "main", "parse", "run"]
 
@@ -155,9 +149,7 @@ def parse(argv: list[str]) -> tuple[RunOptions, TrainConfig]:
     if any(not (a > 0 and math.isfinite(a)) for a in opts.alpha_inits):
         raise ValueError(f"--alpha-inits must be positive, got {list(opts.alpha_inits)}")
     if stored is not None:
-        diff = config_mismatch(
-            canonical_config_dict(stored["config"]), config_to_dict(config), source="config.json"
-        )
+        diff = config_mismatch(stored["config"], config_to_dict(config), source="config.json")
         stored_seeds = int(stored.get("seeds", stored["num_seeds"]))
         if opts.seeds != stored_seeds:
             diff.append(f"seeds (config.json: {stored_seeds}, now: {opts.seeds})")

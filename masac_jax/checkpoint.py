@@ -32,7 +32,10 @@ def config_mismatch(
     saved: dict[str, Any], current: dict[str, Any], prefix: str = "", source: str = "checkpoint"
 ) -> list[str]:
     """``name (SOURCE: saved, now: current)`` for every field whose value differs, with dotted
-    names for nested fields (the fields of ``RESUMABLE_FIELDS`` excepted)."""
+    names for nested fields (the fields of ``RESUMABLE_FIELDS`` excepted). A field that ``saved``
+    lacks, added since it was written, counts at its default (``canonical_config_dict``)."""
+    if not prefix and saved:
+        saved = canonical_config_dict(saved)
     out = []
     for name in sorted(set(saved) | set(current)):
         if not prefix and name in RESUMABLE_FIELDS:
@@ -133,8 +136,7 @@ class Checkpointer:
             except Exception as err:  # unreadable: fall back to an older checkpoint
                 skip(s, "unreadable", err)
                 continue
-            stored = saved.get("config")
-            diff = config_mismatch(canonical_config_dict(stored) if stored else {}, meta["config"])
+            diff = config_mismatch(saved.get("config", {}), meta["config"])
             if saved.get("num_seeds") != meta["num_seeds"]:
                 diff.append(
                     f"num_seeds (checkpoint: {saved.get('num_seeds')}, now: {meta['num_seeds']})"
