@@ -28,8 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from qp import banded, solvers
 from qp import separation as sep_rows
-from qp import solvers
 from qp.minsnap import minsnap_map
 from qp.options import Limits, SmoothOptions, SolverOptions
 from qp.rows import RowKind, RowSet, build_rows
@@ -192,6 +192,11 @@ class Static:
         return build_corridor_qp(self.step_durations, self.opts, self.world)
 
     @property
+    def band(self) -> banded.BandedNewton:
+        """The banded Newton system of ``qp`` (``qp.banded``), built once per structure."""
+        return _band(self.step_durations, self.opts, self.world)
+
+    @property
     def neighbors(self) -> int:
         """``k``: separation rows per robot and interval (0 without separation)."""
         if not self.qp.limits.separation or self.team < 2:
@@ -209,6 +214,13 @@ class Static:
         v_rel = 2.0 * math.sqrt(2.0) * lim.axis_speed
         cert = a * CERT_INTERVAL**2 / 8 + v_rel**2 * CERT_INTERVAL**2 / (16 * lim.distance)
         return a * r**2 / 8 + self.solver.tol * self.opts.half_length + cert
+
+
+@functools.lru_cache(maxsize=64)
+def _band(
+    step_durations: tuple[float, ...], opts: SmoothOptions, world: WorldModel | None
+) -> banded.BandedNewton:
+    return banded.build(build_corridor_qp(step_durations, opts, world), opts.continuity)
 
 
 class CorridorStatus(NamedTuple):
@@ -276,11 +288,25 @@ def _forward(st: Static, rows: solvers.Rows, x0: jax.Array, j_half0: jax.Array):
     name = opts.solver
     if name == "auto":
         name = "ipm" if qp.limits.dynamics else "admm"
+    if name == "ipm" and opts.ipm_linear == "banded":
+        return _banded_ipm(st, rows, x0, j_half0, opts)
     if name == "ipm":
         return solvers.ipm(qp.g, rows, x0, j_half0, opts)
     if name == "admm":
         return solvers.admm(qp.g, qp.lam, rows, x0, j_half0, opts)
     return solvers.boxosqp(qp.g, rows, x0, j_half0, opts)
+
+
+def _banded_ipm(st: Static, rows: solvers.Rows, x0, j_half0, opts) -> solvers.QPResult:
+    """The interior point with the banded Newton system (``qp.banded``), in float64 whatever the
+    caller's dtype (``jax.enable_x64`` for this solve only); the result in ``x0``'s dtype."""
+    dt = x0.dtype
+    is_float = lambda a: jnp.issubdtype(a.dtype, jnp.floating)  # noqa: E731
+    with jax.enable_x64(True):
+        up = lambda a: a.astype(jnp.float64) if is_float(a) else a  # noqa: E731
+        res = solvers.ipm(st.qp.g, jax.tree.map(up, rows), up(x0), up(j_half0), opts, st.band)
+        res = res._replace(iterations=res.iterations.astype(jnp.int32))
+        return jax.tree.map(lambda a: a.astype(dt) if is_float(a) else a, res)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))

@@ -17,7 +17,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-__all__ = ["BLOCK", "Factor", "cholesky", "solve"]
+__all__ = ["BLOCK", "Factor", "cholesky", "lower_inverse", "solve"]
 
 BLOCK = 28
 """Block size (the matrix is padded to a multiple with an identity block)."""
@@ -40,7 +40,7 @@ def _pad_identity(a: jax.Array, size: int) -> jax.Array:
     return jnp.pad(a, ((0, 0), (0, size - n), (0, size - n))) + jnp.diag(pad)
 
 
-def _lower_inverse(low: jax.Array) -> jax.Array:
+def lower_inverse(low: jax.Array) -> jax.Array:
     """``L^-1`` of lower-triangular blocks ``low [B, n, n]`` by forward substitution, one row of
     the inverse per step (``X_i = (e_i - L_i X) / L_ii``, a batched matrix-vector product: the
     rows ``>= i`` of ``X`` are still zero). Measured on 448 blocks of 28: 2.3
@@ -67,7 +67,7 @@ def cholesky(a: jax.Array) -> Factor:
     low = jnp.linalg.cholesky(_pad_identity(a, nb * BLOCK))
     k = jnp.arange(nb)
     diag = low.reshape(b, nb, BLOCK, nb, BLOCK)[:, k, :, k, :]  # [nb, B, BLOCK, BLOCK]
-    inv = _lower_inverse(jnp.swapaxes(diag, 0, 1).reshape(b * nb, BLOCK, BLOCK))
+    inv = lower_inverse(jnp.swapaxes(diag, 0, 1).reshape(b * nb, BLOCK, BLOCK))
     return Factor(low, inv.reshape(b, nb, BLOCK, BLOCK), n)
 
 

@@ -157,6 +157,12 @@ class SolverOptions:
     """Iteration cap of ADMM and BoxOSQP (Table IV: N = 1000)."""
     ipm_max_iter: int = 60
     """Newton-step cap of the interior-point method."""
+    ipm_linear: str = "banded"
+    """The interior point's Newton system: ``"banded"`` (the default: block tridiagonal in the
+    B-spline basis, ``qp.banded``; the interior point then runs in float64, scoped to the solve,
+    and returns the caller's dtype) or ``"dense"`` (the dense whitened matrix factored in the
+    caller's dtype, ``qp.dense``). Measured in ``docs/speed.md``: the banded system is faster and,
+    in float64, converges on more problems."""
     tol: float = 1e-3
     """Tolerance, in units of each row's bound, on the primal residual, the dual residual
     (relative) and the relative gap of the scaled QP; also the slack of ``SolveStatus.feasible``."""
@@ -217,6 +223,8 @@ class SolverOptions:
             raise _bad(self, "solver", f"one of {SOLVERS}")
         if self.boxosqp_eq_qp_solve not in ("lu", "cg", "cg+jacobi"):
             raise _bad(self, "boxosqp_eq_qp_solve", "'lu', 'cg' or 'cg+jacobi'")
+        if self.ipm_linear not in ("banded", "dense"):
+            raise _bad(self, "ipm_linear", "'banded' or 'dense'")
         if self.boxosqp_batch not in ("map", "vmap"):
             raise _bad(self, "boxosqp_batch", "'map' or 'vmap'")
         return self

@@ -259,6 +259,18 @@ def active_set_solve(a: jax.Array, bnd: jax.Array, mask: jax.Array) -> tuple[jax
     return x, nu
 
 
+def _first_max(a: jax.Array) -> jax.Array:
+    """One-hot ``[B, U]`` of the first maximum of each row of ``a [B, U]`` (``argmax`` written
+    with elementwise ops and plain reductions, so that the float64 interior point lowers inside a
+    float32 program: ``argmax``'s lowering builds its initial value in the program's default
+    dtype)."""
+    u = a.shape[-1]
+    iota = jnp.arange(u, dtype=jnp.int32)
+    at_max = a == jnp.max(a, -1, keepdims=True)
+    first = jnp.min(jnp.where(at_max, iota, u), -1, keepdims=True)
+    return iota == first
+
+
 def polish_tolerance(tol: float, dtype: jnp.dtype) -> float:
     """Feasibility slack of an accepted polished point (row units): ``min(tol, 1e-4)`` in float32
     (rounding of ``A x`` is ~1e-6 here), ``min(tol, 1e-8)`` in float64."""
@@ -325,11 +337,8 @@ def polish(
         wrong = jnp.where(up, -y_cur, 0.0) + jnp.where(lo, y_cur, 0.0)  # > 0: wrong sign
         viol = jnp.maximum(vals - vr.hi, vr.lo - vals)  # > 0: violated
         has_wrong = jnp.max(wrong, -1) > 0
-        drop = jax.nn.one_hot(jnp.argmax(wrong, -1), u_n, dtype=bool) & has_wrong[:, None]
-        add = (
-            jax.nn.one_hot(jnp.argmax(viol, -1), u_n, dtype=bool)
-            & (~has_wrong & (jnp.max(viol, -1) > feas_tol))[:, None]
-        )
+        drop = _first_max(wrong) & has_wrong[:, None]
+        add = _first_max(viol) & (~has_wrong & (jnp.max(viol, -1) > feas_tol))[:, None]
         up = (up & ~drop) | (add & (vals > vr.hi))
         lo = (lo & ~drop) | (add & (vals < vr.lo))
         x2, y2, ok2, feas2, vals = solve(up, lo)
@@ -658,29 +667,73 @@ def boxosqp(
 # ----------------------------------------------------------------------------- interior point
 
 
-def _newton_matrix(g: jax.Array, rows: Rows, omega: jax.Array, joint: bool) -> jax.Array:
-    """``I + A^T diag(omega) A``: ``[B, 2 nz, 2 nz]`` (``joint``) or per axis ``[B, A, nz, nz]``.
-
-    A separation row on the position row j adds ``omega n n^T`` to the 2x2 axis block of that row,
-    so every row of ``G`` carries three weights (xx, yy, xy) and the matrix is three weighted
-    Gram matrices of ``G``.
-    """
+def _fold_weights(rows: Rows, omega: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Row weights ``omega [B, U]`` -> per-axis weights of the rows of ``G`` ``[B, A, m]`` and the
+    cross weights ``[B, J]`` of the position rows: a separation row on the position row j adds
+    ``omega n n^T`` to the 2x2 axis block of that row (``A = 2``; the cross weights are zero
+    otherwise)."""
     b, na, m = rows.lb.shape
     j, ll = rows.normal.shape[1:3]
-    nz = g.shape[1]
     w_ax = omega[:, : na * m].reshape(b, na, m)
-    eye = jnp.eye(nz, dtype=g.dtype)
-    if not joint:
-        return eye + jnp.einsum("bam,mn,mk->bank", w_ax, g, g)
+    if na == 1 or ll == 0:
+        return w_ax, jnp.zeros((b, j), omega.dtype)
     w_sep = omega[:, na * m :].reshape(b, j, ll)
     nn = jnp.einsum("bjl,bjla,bjlc->bjac", w_sep, rows.normal, rows.normal)  # [B, J, 2, 2]
-    diag = w_ax.at[:, 0, :j].add(nn[..., 0, 0]).at[:, 1, :j].add(nn[..., 1, 1])
-    kaa = eye + jnp.einsum("bam,mn,mk->bank", diag, g, g)  # [B, 2, nz, nz]
-    gp = g[:j]
-    k01 = jnp.einsum("bj,jn,jk->bnk", nn[..., 0, 1], gp, gp)
+    w_ax = w_ax.at[:, 0, :j].add(nn[..., 0, 0]).at[:, 1, :j].add(nn[..., 1, 1])
+    return w_ax, nn[..., 0, 1]
+
+
+def _newton_matrix(g: jax.Array, rows: Rows, omega: jax.Array, joint: bool) -> jax.Array:
+    """``I + A^T diag(omega) A``: ``[B, 2 nz, 2 nz]`` (``joint``) or per axis ``[B, A, nz, nz]``:
+    three weighted Gram matrices of ``G`` (xx, yy, xy; ``_fold_weights``)."""
+    nz = g.shape[1]
+    eye = jnp.eye(nz, dtype=g.dtype)
+    w_ax, w_xy = _fold_weights(rows, omega)
+    kaa = eye + jnp.einsum("bam,mn,mk->bank", w_ax, g, g)  # [B, A, nz, nz]
+    if not joint:
+        return kaa
+    gp = g[: w_xy.shape[1]]
+    k01 = jnp.einsum("bj,jn,jk->bnk", w_xy, gp, gp)
     top = jnp.concatenate([kaa[:, 0], k01], -1)
     bottom = jnp.concatenate([jnp.swapaxes(k01, -1, -2), kaa[:, 1]], -1)
     return jnp.concatenate([top, bottom], -2)
+
+
+class _Newton(NamedTuple):
+    """The Newton system of one step: ``factor(rows, omega)`` and ``solve(factor, rhs [B, A,
+    nz])``."""
+
+    factor: object
+    solve: object
+
+
+def _dense_newton(g: jax.Array, joint: bool) -> _Newton:
+    from qp import dense
+
+    def fac(rows, omega):
+        k_mat = _newton_matrix(g, rows, omega, joint)
+        b, na, nz = rows.lb.shape[0], rows.lb.shape[1], g.shape[1]
+        return dense.cholesky(k_mat if joint else k_mat.reshape(b * na, nz, nz))
+
+    def sol(f, rhs):
+        b, na, nz = rhs.shape
+        if joint:
+            return dense.solve(f, rhs.reshape(b, -1)).reshape(b, na, nz)
+        return dense.solve(f, rhs.reshape(b * na, nz)).reshape(b, na, nz)
+
+    return _Newton(fac, sol)
+
+
+def _banded_newton(band, joint: bool) -> _Newton:
+    from qp import banded
+
+    def fac(rows, omega):
+        w_ax, w_xy = _fold_weights(rows, omega)
+        m = rows.lb.shape[2]
+        cross = jnp.pad(w_xy, ((0, 0), (0, m - w_xy.shape[1]))) if joint else None
+        return banded.factor(*banded.newton_blocks(band, w_ax, cross))
+
+    return _Newton(fac, lambda f, rhs: banded.solve(band, f, rhs))
 
 
 def _adjoint(g: jax.Array, rows: Rows, v: jax.Array) -> jax.Array:
@@ -737,24 +790,21 @@ def _ipm_init(g, rows: Rows, x0, tol: float) -> _IPMState:
     )
 
 
-def _ipm_run(g, rows: Rows, j_half0, state: _IPMState, steps: int, tol: float) -> _IPMState:
-    """Up to ``steps`` Mehrotra predictor-corrector steps; stops once every problem stopped."""
-    from qp import dense
-
+def _ipm_run(
+    g, rows: Rows, j_half0, state: _IPMState, steps: int, tol: float, band=None
+) -> _IPMState:
+    """Up to ``steps`` Mehrotra predictor-corrector steps; stops once every problem stopped.
+    ``band``: a ``qp.banded.BandedNewton`` for the Newton system (``None``: dense)."""
     b, na, nz = state.x.shape
     joint = rows.normal.shape[2] > 0
+    newton = _dense_newton(g, joint) if band is None else _banded_newton(band, joint)
     vr, has_lo, has_hi = _sides(rows)
     n_sides = jnp.maximum(jnp.sum(has_lo, -1) + jnp.sum(has_hi, -1), 1).astype(state.x.dtype)
     w_max = W_MAX[jnp.dtype(state.x.dtype).name]
 
-    def solve_newton(factor, rhs):
-        if joint:
-            return dense.solve(factor, rhs.reshape(b, -1)).reshape(b, na, nz)
-        return dense.solve(factor, rhs.reshape(b * na, nz)).reshape(b, na, nz)
-
     def direction(factor, w_l, w_u, r_d, r_l, r_u, rc_l, rc_u, s_l, s_u):
         c = -rc_u / s_u - w_u * r_u + rc_l / s_l + w_l * r_l  # [B, U]
-        dx = solve_newton(factor, -r_d - _adjoint(g, rows, c))
+        dx = newton.solve(factor, -r_d - _adjoint(g, rows, c))
         adx = values(g, rows, dx)
         ds_l = jnp.where(has_lo, adx + r_l, 0.0)
         ds_u = jnp.where(has_hi, -adx + r_u, 0.0)
@@ -779,8 +829,7 @@ def _ipm_run(g, rows: Rows, j_half0, state: _IPMState, steps: int, tol: float) -
         mu = (jnp.sum(s_l * z_l, -1) + jnp.sum(s_u * z_u, -1)) / n_sides  # [B]
         w_l = jnp.where(has_lo, jnp.minimum(z_l / s_l, w_max), 0.0)
         w_u = jnp.where(has_hi, jnp.minimum(z_u / s_u, w_max), 0.0)
-        k_mat = _newton_matrix(g, rows, w_l + w_u, joint)
-        factor = dense.cholesky(k_mat if joint else k_mat.reshape(b * na, nz, nz))
+        factor = newton.factor(rows, w_l + w_u)
         aff = direction(factor, w_l, w_u, r_d, r_l, r_u, s_l * z_l, s_u * z_u, s_l, s_u)
         _, ds_l, ds_u, dz_l, dz_u = aff
         alpha = step_length(s_l, s_u, z_l, z_u, ds_l, ds_u, dz_l, dz_u)[:, None]
@@ -841,7 +890,7 @@ IPM_MIN_KEEP = 8
 single scene's robots are all iterated to ``ipm_max_iter``."""
 
 
-def _ipm_group(g, rows: Rows, x0, j_half0, opts: SolverOptions) -> QPResult:
+def _ipm_group(g, rows: Rows, x0, j_half0, opts: SolverOptions, band=None) -> QPResult:
     """Mehrotra predictor-corrector on one group of problems (see ``ipm``), in the stages of
     ``IPM_STAGES``: after each, only the problems still running (at most the next fraction of the
     group) are gathered into a smaller batch and iterated, so a few slow problems do not keep the
@@ -861,13 +910,13 @@ def _ipm_group(g, rows: Rows, x0, j_half0, opts: SolverOptions) -> QPResult:
             plan.append((steps, k))
     for steps, k in plan:
         if k >= b:
-            state = _ipm_run(g, rows, j_half0, state, steps, opts.tol)
+            state = _ipm_run(g, rows, j_half0, state, steps, opts.tol, band)
             continue
         running = ~(state.done | state.infeas | state.stalled)
         _, idx = jax.lax.top_k(running.astype(jnp.int32), k)  # [k] running problems first
         take = lambda a, idx=idx: a[idx]
         sub = _ipm_run(g, jax.tree.map(take, rows), j_half0[idx], jax.tree.map(take, state),
-                       steps, opts.tol)  # fmt: skip
+                       steps, opts.tol, band)  # fmt: skip
         state = jax.tree.map(lambda a, s, idx=idx: a.at[idx].set(s), state, sub)
     # Duals of the active sides only (a side is active where its dual exceeds its slack).
     active = jnp.where(state.z_u > state.s_u, state.z_u, 0.0)
@@ -898,16 +947,25 @@ def _ipm_group(g, rows: Rows, x0, j_half0, opts: SolverOptions) -> QPResult:
 
 
 def ipm(
-    g: np.ndarray, rows: Rows, x0: jax.Array, j_half0: jax.Array, opts: SolverOptions
+    g: np.ndarray,
+    rows: Rows,
+    x0: jax.Array,
+    j_half0: jax.Array,
+    opts: SolverOptions,
+    band=None,
 ) -> QPResult:
     """Mehrotra's predictor-corrector interior-point method on the virtual rows, batched.
 
-    Each Newton step factors ``I + A^T W A`` (the whitened objective makes it well conditioned:
-    eigenvalues >= 1, so float32 is enough) with ``qp.dense``; with separation rows the two axes
-    form one ``2 nz`` system, without them two ``nz`` ones. Converged problems are frozen; a
-    problem whose duals diverge along a Farkas ray (OSQP's certificate on the normalized duals)
-    stops as infeasible. About 20-30 steps whatever the active set, where ADMM needs thousands on
-    the saturated (degenerate) problems of the world rows. ``x0`` only seeds the fallback.
+    Each Newton step solves with ``I + A^T W A`` (eigenvalues >= 1 in the whitened variables):
+    with ``band`` (a ``qp.banded.BandedNewton``) as the block tridiagonal system of the B-spline
+    basis, which needs float64; without it by factoring the dense matrix with ``qp.dense``, where
+    float32 is enough (with separation rows the two axes form one ``2 nz`` system, without them two
+    ``nz`` ones). Converged problems are frozen; a problem whose duals diverge along a Farkas ray
+    (OSQP's certificate on the normalized duals) stops as infeasible. About 20-30 steps whatever
+    the active set, where ADMM needs thousands on the saturated (degenerate) problems of the world
+    rows. ``x0`` only seeds the fallback.
     """
     gj = jnp.asarray(g, x0.dtype)
-    return _grouped(lambda r, x, j: _ipm_group(gj, r, x, j, opts), opts.chunk, rows, x0, j_half0)
+    return _grouped(
+        lambda r, x, j: _ipm_group(gj, r, x, j, opts, band), opts.chunk, rows, x0, j_half0
+    )

@@ -380,9 +380,9 @@ def test_bad_derivative_and_traced_dt():
 def test_large_batch_does_not_hang(team):
     """Batch 256 (512 QPs): jaxlib's batched LAPACK kernels deadlocked here on 2 cores when two ran
     concurrently; the polish and the gradient use plain XLA ops instead (qp.solvers._active_qr).
-    The interior point factors with LAPACK's batched Cholesky (qp.dense): 128 lone robots with
-    the world's rows (no separation rows, so each factorization is 64 problems x 2 axes = 128
-    matrices in one call) finish too."""
+    The interior point factors with LAPACK's batched Cholesky (the banded system's blocks,
+    qp.banded): 128 lone robots with the world's rows (no separation rows, 64 problems x 2 axes
+    = 128 problems per group) finish too."""
     w = np.resize(team, (256,) + team.shape[1:])
     tr = qp.smooth(w, DT)
     assert bool(jnp.all(tr.status.converged))
