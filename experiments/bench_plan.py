@@ -94,12 +94,19 @@ def rvo2_seconds(starts: np.ndarray, goals: np.ndarray, params: EnvParams) -> fl
     return time.perf_counter() - t0
 
 
-def speed(batches: list[int], reps: int, solver: str | None, pool: int | None = None) -> dict:
+def speed(
+    batches: list[int],
+    reps: int,
+    solver: str | None,
+    pool: int | None = None,
+    dense: bool = False,
+) -> dict:
     """Per-scene time at each batch size over the same ``pool`` scenes (default: the largest
     batch), planned in calls of ``batch`` scenes: a warm-up pass first (it compiles the batch's
     program and the stretching's sub-batch programs that these scenes use), then the median of
-    ``reps`` timed passes. Returns the results (``experiments.report.plan_speed_md`` renders
-    them)."""
+    ``reps`` timed passes. With ``dense``, the same planner with the interior point's dense float32
+    Newton system (``ipm_linear="dense"``) is timed beside it. Returns the results
+    (``experiments.report.plan_speed_md`` renders them)."""
     from experiments.report import plan_speed_md
 
     pool = max(batches) if pool is None else pool
@@ -110,6 +117,7 @@ def speed(batches: list[int], reps: int, solver: str | None, pool: int | None = 
     params = EnvParams()
     full = HybridPlanner(policy, solver=solver)
     front = HybridPlanner(policy, backend="polyline")
+    base = HybridPlanner(policy, solver=solver, backend_options={"ipm_linear": "dense"})
     starts, goals = _scenes(3, pool, 1.0, SEED)
     t_rvo = float(np.median([rvo2_seconds(starts, goals, params) for _ in range(reps)])) / pool
     res = {"scenes": pool, "reps": reps, "rvo2_ms": 1e3 * t_rvo, "batches": []}
@@ -120,14 +128,16 @@ def speed(batches: list[int], reps: int, solver: str | None, pool: int | None = 
 
         warm = run_all(full)  # compiles, stretching's programs included
         run_all(front)
-        res["batches"].append(
-            {
-                "batch": b,
-                "planner_ms": 1e3 * _time(lambda: run_all(full), reps) / pool,
-                "frontend_ms": 1e3 * _time(lambda: run_all(front), reps) / pool,
-                "stretched": sum(int(np.sum(np.asarray(r.time_scale) > 1)) for r in warm),
-            }
-        )
+        row = {
+            "batch": b,
+            "planner_ms": 1e3 * _time(lambda: run_all(full), reps) / pool,
+            "frontend_ms": 1e3 * _time(lambda: run_all(front), reps) / pool,
+            "stretched": sum(int(np.sum(np.asarray(r.time_scale) > 1)) for r in warm),
+        }
+        if dense:
+            run_all(base)
+            row["dense_ms"] = 1e3 * _time(lambda: run_all(base), reps) / pool
+        res["batches"].append(row)
         print(f"batch {b}: {res['batches'][-1]}", flush=True)
     print("\n" + plan_speed_md(res))
     return res
@@ -342,6 +352,12 @@ def main() -> None:
     )
     ap.add_argument("--solver", default=None, help=f"one of {qp.SOLVERS} (default: the library's)")
     ap.add_argument(
+        "--dense",
+        action="store_true",
+        help="speed: also time the planner with the dense float32 Newton system "
+        "(ipm_linear='dense') beside the default, in the same process",
+    )
+    ap.add_argument(
         "--sizes", type=int, nargs="*", default=[3, 6, 12], help="--targets: team sizes (3, 6, 12)"
     )
     ap.add_argument(
@@ -375,7 +391,7 @@ def main() -> None:
                 _write(args.out, args.solver, time.perf_counter() - t0, sizes=results)
     else:
         batches = args.batches or ([1, 4] if args.quick else [1, 64, 256])
-        res = speed(batches, 1 if args.quick else args.reps, args.solver, args.scenes)
+        res = speed(batches, 1 if args.quick else args.reps, args.solver, args.scenes, args.dense)
         if args.out:
             _write(args.out, args.solver, time.perf_counter() - t0, speed=res)
     print(f"\ntotal {time.perf_counter() - t0:.0f} s")

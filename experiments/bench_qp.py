@@ -9,7 +9,8 @@ Run from the repository root (it uses the references of ``tests/qp_reference.py`
 **Problems.** The shipped policy plans held-out random 3-robot scenes (51 waypoints, 50 segments);
 each robot's QP has the world's action, step-action and arena rows and the separation rows against
 its teammates (``qp.smooth(waypoints, 0.1, world=EnvParams())``). Per batch size (scenes), in one
-process: the default solver (``auto``: the interior point), ADMM with the per-sample projection,
+process: the default solver (``auto``: the interior point with its banded float64 Newton system),
+the interior point with the dense float32 one (``dense``), ADMM with the per-sample projection,
 jaxopt's BoxOSQP (small batches only) and C OSQP (``osqp``, eps 1e-3, a Python loop that updates
 one solver's matrix and bounds per problem, on at most ``--c-max`` problems: its time per problem
 does not depend on the batch) on exactly the same scaled reduced problems. Accuracy is against a
@@ -18,8 +19,9 @@ float64 interior point (KKT residual 1e-9): relative snap-cost error and the lar
 (compiling) call.
 
 **Episode length.** The same at 50, 100 and 200 segments (a robot driven by the world with
-saturated actions, one trajectory per problem, no separation): the default solver on the dense
-whitened problem (cost per step ~ segments^2 to ^3), C OSQP on the same dense problem, and C OSQP
+saturated actions, one trajectory per problem, no separation): the default solver (its banded
+Newton system: cost per step ~ segments), the interior point with the dense whitened Newton system
+(cost per step ~ segments^2 to ^3), C OSQP on the same dense problem, and C OSQP
 on the sparse form (the polynomial coefficients with the equalities as rows and every row local;
 cost per iteration ~ segments).
 """
@@ -76,10 +78,18 @@ def _accuracy(cq, coeffs: np.ndarray, viol: np.ndarray, j_ref: np.ndarray) -> st
 
 
 SOLVER_LABELS = {
-    "auto": "interior point (auto)",
+    "auto": "interior point (auto: banded float64 Newton system)",
+    "dense": "interior point, dense float32 Newton system",
     "admm": "ADMM + projection",
     "boxosqp": "jaxopt BoxOSQP",
 }
+SOLVER_OPTIONS = {
+    "auto": {},
+    "dense": {"solver": "ipm", "ipm_linear": "dense"},
+    "admm": {"solver": "admm"},
+    "boxosqp": {"solver": "boxosqp"},
+}
+"""``qp.smooth`` options of each ``--solvers`` entry."""
 
 
 def batches(sizes: list[int], reps: int, c_max: int, box_max: int, solvers: list[str]) -> None:
@@ -117,7 +127,8 @@ def batches(sizes: list[int], reps: int, c_max: int, box_max: int, solvers: list
         for solver in solvers:
             if solver == "boxosqp" and b > box_max:
                 continue
-            fn = lambda w=w, s=solver: qp.smooth(w, DT, world=world, solver=s)  # noqa: E731
+            kw = SOLVER_OPTIONS[solver]
+            fn = lambda w=w, kw=kw: qp.smooth(w, DT, world=world, **kw)  # noqa: E731
             first, sec = _time(fn, reps)
             tr = fn()
             st_ = tr.status
@@ -137,6 +148,9 @@ def batches(sizes: list[int], reps: int, c_max: int, box_max: int, solvers: list
         if "auto" in ms_of:
             ratio = c_ms / ms_of["auto"]
             print(f"scenes {b}: the interior point is {ratio:.1f}x C osqp's time per trajectory")
+        if "auto" in ms_of and "dense" in ms_of:
+            ratio = ms_of["dense"] / ms_of["auto"]
+            print(f"scenes {b}: the banded Newton system is {ratio:.2f}x faster than the dense one")
 
 
 def _saturated(steps: int) -> np.ndarray:
@@ -195,21 +209,26 @@ def lengths(segments: list[int], batch: int, reps: int) -> None:
     wm = qp.WorldModel.from_env(world)
     print(
         "\n| segments | variables / rows per axis | interior point, batch "
-        f"{batch} (ms / traj.) | steps | C osqp dense (ms) | its | C osqp sparse (ms) | its |"
+        f"{batch} (ms / traj.) | steps | dense Newton system, batch {batch} (ms / traj.) | steps "
+        "| C osqp dense (ms) | its | C osqp sparse (ms) | its |"
     )
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for k in segments:
         w = _saturated(k).astype(np.float32)
         wb = np.repeat(w, batch, 0)
         fn = lambda wb=wb: qp.smooth(wb, DT, world=world)  # noqa: E731
         _, sec = _time(fn, reps)
         tr = fn()
+        fd = lambda wb=wb: qp.smooth(wb, DT, world=world, ipm_linear="dense")  # noqa: E731
+        _, sec_d = _time(fd, reps)
+        it_d = int(np.max(fd().status.iterations))
         st = Static(tuple([DT] * k), qp.SmoothOptions(), qp.SolverOptions(), wm, 1)
         r = osqp_solve(problem(st, w), eps=1e-3, max_iter=20000)
         t_sparse, it_sparse = _sparse_osqp(k, w, wm)
         print(
             f"| {k} | {st.qp.num_vars} / {st.qp.num_rows} | {1e3 * sec / batch:.1f} | "
-            f"{int(np.max(tr.status.iterations))} | {1e3 * r.seconds / 2:.1f} | "
+            f"{int(np.max(tr.status.iterations))} | {1e3 * sec_d / batch:.1f} | {it_d} | "
+            f"{1e3 * r.seconds / 2:.1f} | "
             f"{int(r.iterations.max())} | {1e3 * t_sparse:.1f} | {it_sparse} |",
             flush=True,
         )

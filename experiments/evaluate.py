@@ -4,6 +4,7 @@
     python -m experiments.evaluate --runs runs/NAME ...  # plus every seed of each training run
     python -m experiments.evaluate --policy-dir DIR      # a Policy.save() directory as MASAC
     python -m experiments.evaluate --quick               # a few episodes (smoke test)
+    python -m experiments.evaluate --table5-only --out DIR   # re-measure Table V in DIR's results
     python -m experiments.evaluate --out docs/results/evaluate   # the committed results
 
 Writes into ``--out`` (default ``out/eval``):
@@ -25,6 +26,11 @@ Writes into ``--out`` (default ``out/eval``):
   distance and average time;
 - ``fig4_learning_curves.png`` (with ``--runs``): validation success against world-steps for each
   run, mean and spread over its seeds (the paper's Fig. 4).
+
+``--table5-only`` re-measures Table V alone (after a change of the back-end) and rewrites it into
+the ``results.json`` and ``tables.md`` already in ``--out``, leaving every other number as it was;
+the file then records the command of each part (``settings.command``, ``settings.table5_command``)
+and the MASAC front-end must be the one that wrote the file.
 
 A learned baseline (``maddpg``, ``matd3``, ``maac``) is its shipped policy
 (``load_pretrained(name)``) where there is one, else the validation-chosen seed and checkpoint of
@@ -94,6 +100,44 @@ def _masac_frontend(policy_dir: Path | None, runs: tuple[Path, ...]) -> tuple[An
     )
 
 
+def _update_table5(
+    out: Path, masac, t5_method, table5, backends, backend_options, retime, command, say
+) -> dict[str, Any]:
+    """``--table5-only``: Table V measured again and written into ``out``'s results."""
+    import jax
+
+    from experiments import evaluation, report
+
+    t0 = time.perf_counter()
+    res = json.loads((out / "results.json").read_text())
+    s = res["settings"]
+    info = _jsonable(masac[0].info) if masac else None
+    if s.get("masac") != (masac[1] if masac else None) or s.get("policy_info") != info:
+        raise ValueError(
+            f"--table5-only: {out / 'results.json'} was written with the MASAC front-end "
+            f"{s.get('policy_info')}, not {info}; run the whole evaluation instead"
+        )
+    say(f"Table V: {list(backends)} on {t5_method.name}'s waypoints")
+    _, rollouts = evaluation.evaluate_methods([t5_method], table5, {})
+    res["table5"] = _jsonable(
+        {
+            "frontend": t5_method.name,
+            "label": t5_method.label,
+            "cases": evaluation.smooth_with_backends(
+                t5_method, table5, rollouts, backends, backend_options, retime
+            ),
+        }
+    )
+    s["table5_command"] = command
+    s["table5_backend_options"] = dict(backend_options or {})
+    s["table5_jax"] = jax.__version__
+    s["table5_runtime_s"] = time.perf_counter() - t0
+    (out / "tables.md").write_text(report.tables_markdown(res))
+    (out / "results.json").write_text(json.dumps(res, indent=1) + "\n")
+    say(f"wrote Table V into {out / 'results.json'} and tables.md")
+    return res
+
+
 def _jsonable(x: Any) -> Any:
     if isinstance(x, dict):
         return {str(k): _jsonable(v) for k, v in x.items()}
@@ -126,6 +170,7 @@ def run(
     retime: tuple[float, ...] | None = None,
     command: str = "python -m experiments.evaluate",
     progress: bool = True,
+    table5_only: bool = False,
 ) -> dict[str, Any]:
     """Everything in the module docstring; returns the ``results.json`` contents.
 
@@ -161,6 +206,8 @@ def run(
 
     runs = tuple(Path(r) for r in runs)
     seeds = {r: check_run_dir(r) for r in runs}  # fail fast, before any work
+    if table5_only and not (Path(out) / "results.json").exists():
+        raise FileNotFoundError(f"--table5-only: no results.json in --out {out} to update")
 
     import jax
 
@@ -194,6 +241,10 @@ def run(
     if not t5_method.implemented:
         raise ValueError(f"--table5-frontend {table5_frontend!r} is not implemented yet")
 
+    if table5_only:
+        return _update_table5(
+            Path(out), masac, t5_method, table5, backends, backend_options, retime, command, say
+        )
     say(f"Table III and the fixed scenes: {[m.name for m in all_methods if m.implemented]}")
     cases, rollouts = evaluation.evaluate_methods(all_methods, [*table3, *scene_cases.values()])
     say(f"Table V: {list(backends)} on {table5_frontend}'s waypoints")
@@ -352,6 +403,12 @@ def _parser():
     ap.add_argument(
         "--quick", action="store_true", help=f"small fast run: {QUICK} unless given explicitly"
     )
+    ap.add_argument(
+        "--table5-only",
+        action="store_true",
+        help="measure Table V alone and write it into the results.json and tables.md already in "
+        "--out (the rest kept as it was)",
+    )
     ap.add_argument("--no-progress", action="store_true", help="print no progress lines")
     return ap
 
@@ -389,6 +446,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         retime=retime_option(a).get("retime"),
         command=" ".join(["python -m experiments.evaluate", *argv]),
         progress=not a.no_progress,
+        table5_only=a.table5_only,
     )
 
 

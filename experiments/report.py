@@ -329,6 +329,9 @@ def table5_md(res: dict[str, Any]) -> str:
             f"Front-end waypoints' own minimum distance: {first['min_distance_waypoints']:.3f} m.",
             "",
         ]
+    cmd = res.get("settings", {}).get("table5_command")
+    if cmd:
+        out.append(f"Table V measured again on its own: `{cmd}`.")
     return "\n".join(out).rstrip()
 
 
@@ -475,17 +478,20 @@ def plan_speed_md(res: dict[str, Any]) -> str:
     for a whole results file, the command and machine that wrote it)."""
     sp = res.get("speed", res)
     one = sp["batches"][0]["planner_ms"]
+    dense = all("dense_ms" in b for b in sp["batches"])
+    extra = " dense Newton system (ms/scene) | dense / planner |" if dense else ""
     lines = [
         f"| batch (scenes per call) | planner (ms/scene) | front-end only (ms/scene) | RVO2 "
         f"(ms/scene) | planner / RVO2 | per scene against batch {sp['batches'][0]['batch']} | "
-        f"scenes stretched (of {sp['scenes']}) |",
-        "|---:|---:|---:|---:|---:|---:|---:|",
+        f"scenes stretched (of {sp['scenes']}) |{extra}",
+        "|---:|---:|---:|---:|---:|---:|---:|" + ("---:|---:|" if dense else ""),
     ]
     for b in sp["batches"]:
+        cells = f" {b['dense_ms']:.2f} | {b['dense_ms'] / b['planner_ms']:.2f} |" if dense else ""
         lines.append(
             f"| {b['batch']} | {b['planner_ms']:.2f} | {b['frontend_ms']:.2f} | "
             f"{sp['rvo2_ms']:.3f} | {b['planner_ms'] / sp['rvo2_ms']:.1f} | "
-            f"{b['planner_ms'] / one:.2f} | {b['stretched']} |"
+            f"{b['planner_ms'] / one:.2f} | {b['stretched']} |{cells}"
         )
     if "command" not in res:
         return "\n".join(lines)

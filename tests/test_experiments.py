@@ -372,6 +372,34 @@ def test_failure_metrics_tell_stalled_from_still_moving_robots():
         evaluate_case(ctrl, "random3", params, 2, metrics=failure_metrics)
 
 
+def test_table5_only_rewrites_table5_and_keeps_the_rest(quick, policy_dir, tmp_path):
+    """``--table5-only`` measures Table V again into an existing results directory: the new
+    back-ends replace Table V, every other entry stays, the file records both commands, and a
+    different MASAC front-end is refused before any work."""
+    import shutil
+
+    src, before = quick
+    out = tmp_path / "eval"
+    shutil.copytree(src, out)
+    common = ["--quick", "--out", str(out), "--fig6-scene", FIG6, "--team-sizes", "3"]
+    common += ["--methods", "masac", "--no-progress"]
+    res = ev.main([*common, "--policy-dir", str(policy_dir), "--table5-only",
+                   "--backends", "polyline"])  # fmt: skip
+    assert [list(c["backends"]) for c in res["table5"]["cases"].values()] == [["polyline"]] * 2
+    assert [list(c["backends"]) for c in before["table5"]["cases"].values()] != [["polyline"]] * 2
+    for key in ("cases", "runs", "methods", "sections", "learning_curves"):
+        assert res[key] == before[key], key
+    assert res["settings"]["command"] == before["settings"]["command"]
+    assert "--table5-only" in res["settings"]["table5_command"]
+    assert json.loads((out / "results.json").read_text())["table5"] == res["table5"]
+    assert "Table V measured again on its own" in (out / "tables.md").read_text()
+    other = random_policy(hidden=(8,)).save(tmp_path / "other")
+    with pytest.raises(ValueError, match="was written with the MASAC front-end"):
+        ev.main([*common, "--policy-dir", str(other), "--table5-only"])
+    with pytest.raises(FileNotFoundError, match="no results.json"):
+        ev.main([*common[:1], "--out", str(tmp_path / "empty"), "--table5-only", "--no-progress"])
+
+
 @pytest.mark.parametrize(
     ("args", "match"),
     [
@@ -476,6 +504,12 @@ def test_plan_speed_table_renders_ratios_and_the_command():
     doc = dict(command="python -m experiments.bench_plan", seconds=3, device="cpu", jax="0")
     doc.update(machine="x86_64, 2 cores", solver="auto", seed=1, speed=sp)
     assert md in report.plan_speed_md(doc) and "median of 2 passes" in report.plan_speed_md(doc)
+    for b, ms in zip(sp["batches"], (120.0, 60.0), strict=True):  # bench_plan --dense
+        b["dense_ms"] = ms
+    md = report.plan_speed_md(sp)
+    assert "dense Newton system (ms/scene) | dense / planner |" in md
+    assert "| 1 | 40.00 | 2.00 | 0.500 | 80.0 | 1.00 | 1 | 120.00 | 3.00 |" in md
+    assert "| 8 | 30.00 | 1.00 | 0.500 | 60.0 | 0.75 | 1 | 60.00 | 2.00 |" in md
 
 
 def test_plan_speed_refuses_batches_that_do_not_divide_the_scenes():
