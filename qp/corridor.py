@@ -37,6 +37,7 @@ from qp.structure import equality_constraints, make_layout, reduce, snap_cost
 from qp.world import WorldModel
 
 __all__ = [
+    "ARENA_INSET",
     "CERT_INTERVAL",
     "CorridorQP",
     "CorridorStatus",
@@ -47,6 +48,12 @@ __all__ = [
     "violation",
 ]
 
+ARENA_INSET = 1e-5
+"""The QP's arena rows stop this far (m) inside the walls. The world stops a robot's velocity on an
+axis where it is past a wall by any amount, so a plan along a wall that float32 rounding put 1e-7
+m outside drove the world 1 cm off it. 1e-5 m covers that rounding; an inset of the solver's
+whole tolerance on a box row (1e-4 m) left a robot that starts at rest on a wall without a
+feasible plan (it cannot leave the wall that fast), 3e-5 m did not."""
 CERT_INTERVAL = 0.01
 """Grid step (s) of the continuous-time separation certificate (``qp.separation.certify``)."""
 
@@ -239,15 +246,16 @@ class CorridorStatus(NamedTuple):
     separation_active: jax.Array  # bool: a separation row binds at the returned point
 
 
-def _phys_bounds(st: Static, center, half, part, unit, is_box, offset):
-    """Row bounds in row units from physical centres ``[B, 2, R]`` (arena-clipped box rows)."""
+def _phys_bounds(st: Static, center, half, part, unit, is_box, offset, inset=0.0):
+    """Row bounds in row units from physical centres ``[B, 2, R]`` (arena-clipped box rows);
+    ``inset`` (m) moves the arena clip inwards (``ARENA_INSET`` for the QP's rows)."""
     lo, hi = center - half, center + half
     lim = st.qp.limits
     if lim.dynamics:
         h = lim.world.arena_half_size
         off = offset[:, :, None]  # [B, 2, 1] positions are relative to the first waypoint
-        lo = jnp.where(is_box, jnp.maximum(lo, -h - off), lo)
-        hi = jnp.where(is_box, jnp.minimum(hi, h - off), hi)
+        lo = jnp.where(is_box, jnp.maximum(lo, -h + inset - off), lo)
+        hi = jnp.where(is_box, jnp.minimum(hi, h - inset - off), hi)
     return (lo - part) / unit, (hi - part) / unit
 
 
@@ -389,7 +397,10 @@ def _rows(st: Static, d: jax.Array, offset: jax.Array, team_poly: jax.Array | No
     part = jnp.einsum("rd,bad->bar", jnp.asarray(qp.part, dt), d)
     is_box = jnp.asarray(qp.kept("kind") == RowKind.BOX)
     unit = jnp.asarray(qp.kept("unit"), dt)
-    lb, ub = _phys_bounds(st, center, jnp.asarray(qp.kept("half"), dt), part, unit, is_box, offset)
+    lb, ub = _phys_bounds(
+        st, center, jnp.asarray(qp.kept("half"), dt), part, unit, is_box, offset,
+        inset=ARENA_INSET,
+    )  # fmt: skip
     k = st.neighbors
     j = qp.num_pos
     if k == 0:

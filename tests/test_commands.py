@@ -32,17 +32,15 @@ LONG = {
         "a benchmark (minutes, against JaxMARL from the bench extra); its world is tested in "
         "test_env.py"
     ),
-    "python -m experiments.bench_plan --batches 1 64 256 --reps 3 "
+    "python -m experiments.bench_plan --batches 1 64 256 --reps 3 --dense "
     "--out docs/results/backend/speed.json": (
         "a benchmark (about 5 min) that rewrites a committed results file; the planner is tested "
         "in test_planner.py, the table's renderer in test_experiments.py"
     ),
-    "python -m experiments.bench_qp --batches 1 64 256 --solvers auto --segments": (
+    "python -m experiments.bench_qp --batches 1 64 256 --solvers auto dense --segments 50 100 "
+    "200": (
         "a benchmark (about 7 min, C OSQP on 3 + 48 + 48 trajectories); the script is run small "
         "in test_bench_qp_runs_small"
-    ),
-    "python -m experiments.bench_qp --batches --segments 50 100 200": (
-        "a benchmark (about 3 min); the script is run small in test_bench_qp_runs_small"
     ),
     "python -m experiments.evaluate --runs runs/ctg99long --out docs/results/evaluate": (
         "regenerates the committed results from the shipped MASAC's training run (7 to 9 "
@@ -140,10 +138,13 @@ def test_readme_commands_run_as_written():
 
 def test_bench_qp_runs_small():
     """The QP benchmark on one scene and a 20-segment sweep: both tables and the ratio line."""
-    args = ["--quick", "--batches", "1", "--solvers", "auto", "--c-max", "3", "--segments", "20"]
+    args = ["--quick", "--batches", "1", "--solvers", "auto", "dense", "--c-max", "3"]
+    args += ["--segments", "20"]
     got = _run([sys.executable, "-m", "experiments.bench_qp", *args], timeout=300)
     assert got.returncode == 0, got.stderr[-2000:]
-    assert re.search(r"^\| 1 \| interior point \(auto\) \|", got.stdout, re.M), got.stdout
+    assert re.search(r"^\| 1 \| interior point \(auto: banded", got.stdout, re.M), got.stdout
+    assert "| 1 | interior point, dense float32 Newton system |" in got.stdout
+    assert "scenes 1: the banded Newton system is" in got.stdout
     assert "| 1 | C osqp eps 1e-3 (3 traj.) |" in got.stdout
     assert "scenes 1: the interior point is" in got.stdout
     assert "ADMM" not in got.stdout and "BoxOSQP" not in got.stdout  # --solvers auto

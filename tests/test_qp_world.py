@@ -138,6 +138,38 @@ def test_world_driven_by_step_actions_follows_the_plan(bang):
     assert drive(paper) > 0.01
 
 
+def test_plan_along_a_wall_stays_inside_the_arena_and_the_world_follows_it():
+    """A robot the world drives along the top wall, pushing into it (its waypoints at y = h): the
+    plan stays inside the arena at every 1 ms sample between its start and goal on the wall (the
+    arena rows are inset by ``qp.corridor.ARENA_INSET``), so the world driven by its step actions
+    does not meet the wall, which would stop its velocity, and stays within 2e-4 m of the plan."""
+    env, one = MultiRobotEnv(), EnvParams(num_robots=1)
+    t = np.arange(STEPS) * DT
+    acts = np.stack([np.where(t < 1.5, 0.6, -0.6), np.full_like(t, 0.3)], -1)[:, None]
+    start = jnp.asarray([[-0.6, WORLD.arena_half_size]], jnp.float32)
+    _, state = env.init_state(start, start, one)
+
+    def step(st, a):
+        _, st, *_ = env.step_env(None, st, a, one)
+        return st, st.pos
+
+    _, pos = jax.lax.scan(step, state, jnp.asarray(acts, jnp.float32))
+    w = np.asarray(jnp.swapaxes(jnp.concatenate([start[None], pos]), 0, 1))  # [1, 31, 2]
+    h = WORLD.arena_half_size
+    assert np.sum(w[0, :, 1] >= h) >= 10  # the waypoints run along the wall
+    plan = qp.smooth(w, DT, world=WORLD)
+    assert bool(jnp.all(plan.status.converged)) and bool(jnp.all(plan.status.feasible))
+    tf = np.linspace(0.0, STEPS * DT, 3001)
+    fine = np.asarray(plan.evaluate(tf))
+    assert np.abs(fine).max() <= h + 1e-6  # start and goal are on the wall (float32 rounding)
+    inner = fine[:, (tf > 0.1) & (tf < STEPS * DT - 0.1)]
+    assert np.abs(inner).max() < h
+    _, st0 = env.init_state(start, start, one)
+    _, driven = jax.lax.scan(step, st0, jnp.swapaxes(qp.step_actions(plan, WORLD), 0, 1))
+    target = jnp.swapaxes(plan.evaluate(jnp.arange(1, STEPS + 1) * DT), 0, 1)
+    assert float(jnp.max(jnp.abs(driven - target))) <= 2e-4
+
+
 def test_waypoints_closer_than_safe_distance_are_planned_and_flagged(plan):
     """Waypoints that pass at 0.2 m: no exception, finite coefficients, the rows ask for what the
     waypoints keep (``relaxed``) and the robots are reported unsafe."""
