@@ -234,7 +234,7 @@ def run(
         )
     }
     fig6_case = next(iter(scene_cases.values()))
-    table5 = [make_case(fig6_scene, base), table3[0]]
+    table5 = [fig6_case, table3[0]]  # Fig. 6's jittered episodes, Table III's first team size
     learned = evaluation.learned_frontends(methods, runs)
     all_methods = evaluation.make_methods(methods, masac, base, learned)
     t5_method = next(m for m in all_methods if m.name == table5_frontend)

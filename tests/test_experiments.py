@@ -176,7 +176,7 @@ def test_quick_run_writes_tables_json_and_figures(quick):
         "scenes": ["bilateral-12-60", "crossing-3-60"],
         "fig6": "bilateral-12-60",
         "fig7": ["crossing-3-60"],
-        "table5": ["bilateral-12-100", "random-3-50"],
+        "table5": ["bilateral-12-60", "random-3-50"],
     }
     t3 = data["cases"]["random-3-50"]
     assert t3["episodes"] == ev.QUICK["episodes"] and set(t3["methods"]) == {
@@ -191,11 +191,12 @@ def test_quick_run_writes_tables_json_and_figures(quick):
         assert met["total_time"] >= t3["reference"]["axis_bound_time"] - 1e-6
     ref = t3["reference"]
     assert ref["axis_bound_time"] <= ref["total_time"] <= ref["total_time_uncapped"]
-    # The 12-robot scene lives in its own arena in the scenes and in Table V alike.
+    # The 12-robot scene lives in its own arena in the scenes and in Table V alike; Table V
+    # smooths the fixed scene's own (jittered) episodes.
     half = scenarios.scenario_arena("bilateral", 12)[1]
-    for name in ("bilateral-12-60", "bilateral-12-100"):
-        assert data["cases"][name]["arena_half_size"] == pytest.approx(half)
-    assert data["table5"]["cases"]["bilateral-12-100"]["arena_half_size"] == pytest.approx(half)
+    assert data["cases"]["bilateral-12-60"]["arena_half_size"] == pytest.approx(half)
+    assert "bilateral-12-100" not in data["cases"]
+    assert data["table5"]["cases"]["bilateral-12-60"]["arena_half_size"] == pytest.approx(half)
     masac_run, maddpg_run = data["runs"]
     assert (masac_run["algorithm"], maddpg_run["algorithm"]) == ("masac", "maddpg")
     assert masac_run["chunk"] == 1 and maddpg_run["label"] == "MADDPG, tiny-maddpg"
@@ -208,7 +209,7 @@ def test_quick_run_writes_tables_json_and_figures(quick):
     t5 = data["table5"]["cases"]
     assert list(t5["random-3-50"]["backends"]) == BACKENDS.split(",")
     assert t5["random-3-50"]["backends"]["min_snap_corridor"]["trajectories"] == 3 * 8
-    assert t5["bilateral-12-100"]["backends"]["polyline"]["trajectories"] == 12
+    assert t5["bilateral-12-60"]["backends"]["polyline"]["trajectories"] == 12 * 2  # 2 episodes
 
     md = (out / "tables.md").read_text()
     assert md == report.tables_markdown(data)
