@@ -55,9 +55,8 @@ def bspline_design(x: np.ndarray, knots: np.ndarray, degree: int) -> np.ndarray:
 
 def spline_basis(durations: np.ndarray, order: int, continuity: int) -> np.ndarray:
     """Every B-spline of degree ``order`` with ``C^continuity`` joints at the segment ends, as
-    normalized-time coefficients per segment (``qp.poly``): ``[K (order + 1), 2 + (K - 1) mu +
-    2 order]`` with ``mu = order - continuity`` (clamped ends, interior knots of multiplicity
-    ``mu``)."""
+    normalized-time coefficients per segment (``qp.poly``): ``[K (order + 1), order + 1 + (K - 1)
+    mu]`` with ``mu = order - continuity`` (clamped ends, interior knots of multiplicity ``mu``)."""
     k_seg = len(durations)
     n1 = order + 1
     mu = order - continuity
