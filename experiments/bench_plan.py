@@ -2,6 +2,7 @@
 
     python -m experiments.bench_plan                  # per-scene time at batch 1, 64, 256
     python -m experiments.bench_plan --targets        # safety / drivability / snap-cost targets
+    python -m experiments.bench_plan --breakdown      # also: where one batch-256 call's time goes
     python -m experiments.bench_plan --quick          # smoke run of both
 
 **Speed.** Random 3-robot scenes from a seed disjoint from the evaluation seed, planned by the
@@ -10,7 +11,10 @@ size plans the same scenes (all of them, in calls of that many scenes; a warm-up
 then the median of repeated passes), so batch 1 is the mean over the scenes planned one at a
 time, stretched scenes included. The RVO2 C++ library (``pyrvo``, one simulator per scene,
 ``world_config`` parameters, the episode's steps) runs on the same scenes in the same process. The
-front-end alone (``polyline`` back-end) is timed too.
+front-end alone (``polyline`` back-end) is timed too. ``--breakdown`` adds, for one call on all
+the scenes, the time of each of ``plan``'s programs run alone (the front-end's rollouts, the
+back-end on the front-end's timing, each stretched retry at its padded batch) against the whole
+call, and the interior point's iteration counts.
 
 **Targets.** For 3 robots (default arena, 50 steps; the first 64 scenes whose waypoints keep
 ``safe_distance``), 6 robots (default arena, 100 steps) and 12 robots (3 m arena, 100 steps), the
@@ -60,13 +64,26 @@ def _scenes(n: int, num: int, half: float, seed: int) -> tuple[np.ndarray, np.nd
 
 
 def _time(fn, reps: int) -> float:
-    """Median wall time of ``fn()`` (a list of ``PlanResult``) over ``reps`` calls."""
+    """Median wall time of ``fn()`` (any pytree of arrays, such as a list of ``PlanResult``) over
+    ``reps`` calls, each waited for."""
     ts = []
     for _ in range(reps):
         t0 = time.perf_counter()
-        jax.block_until_ready([r.trajectory.coeffs for r in fn()])
+        jax.block_until_ready(fn())
         ts.append(time.perf_counter() - t0)
     return float(np.median(ts))
+
+
+def _interleaved(fns: list, reps: int) -> list[float]:
+    """Median wall time of each of ``fns`` over ``reps`` rounds, each round calling every one of
+    them once in turn (so a change in the host's speed during the run falls on all of them)."""
+    ts = [[] for _ in fns]
+    for _ in range(reps):
+        for t, fn in zip(ts, fns, strict=True):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            t.append(time.perf_counter() - t0)
+    return [float(np.median(t)) for t in ts]
 
 
 def rvo2_seconds(starts: np.ndarray, goals: np.ndarray, params: EnvParams) -> float:
@@ -100,13 +117,15 @@ def speed(
     solver: str | None,
     pool: int | None = None,
     dense: bool = False,
+    split: bool = False,
 ) -> dict:
     """Per-scene time at each batch size over the same ``pool`` scenes (default: the largest
     batch), planned in calls of ``batch`` scenes: a warm-up pass first (it compiles the batch's
     program and the stretching's sub-batch programs that these scenes use), then the median of
     ``reps`` timed passes. With ``dense``, the same planner with the interior point's dense float32
-    Newton system (``ipm_linear="dense"``) is timed beside it. Returns the results
-    (``experiments.report.plan_speed_md`` renders them)."""
+    Newton system (``ipm_linear="dense"``) is timed beside it; with ``split``, ``breakdown`` of
+    one call on all the scenes is added. Returns the results (``experiments.report.plan_speed_md``
+    and ``plan_breakdown_md`` render them)."""
     from experiments.report import plan_speed_md
 
     pool = max(batches) if pool is None else pool
@@ -139,7 +158,76 @@ def speed(
             row["dense_ms"] = 1e3 * _time(lambda: run_all(base), reps) / pool
         res["batches"].append(row)
         print(f"batch {b}: {res['batches'][-1]}", flush=True)
+    if split:
+        res["breakdown"] = breakdown(full, starts, goals, reps)
     print("\n" + plan_speed_md(res))
+    return res
+
+
+def breakdown(planner: HybridPlanner, starts: np.ndarray, goals: np.ndarray, reps: int) -> dict:
+    """Where one ``planner.plan(starts, goals)`` call on all the scenes goes: each of its jitted
+    programs timed alone on that call's own inputs (the front-end's rollouts, the back-end on the
+    front-end's timing, then each stretch factor's retry on the scenes still infeasible, padded to
+    ``retry_batch``) and the whole call, after a warm-up, medians of ``reps`` rounds that call
+    each in turn; and the
+    interior point's iterations per trajectory, with the mean over the solver's groups
+    (``SolverOptions.chunk`` trajectories) of each group's slowest, which sets how long the
+    group's last, compacted stage runs (``qp.solvers.IPM_STAGES``).
+    The whole call's time above the sum of its programs' is the host's part (validation,
+    stretching's bookkeeping, dispatch)."""
+    from masac_jax.planner import retry_batch
+
+    b, n = starts.shape[:2]
+    s, g, key = jnp.asarray(starts), jnp.asarray(goals), jax.random.PRNGKey(0)
+    front = planner._program("plan", b, n)
+    wp = front(s, g, key)["waypoints"]
+    first = planner._program("backend", b, n)
+    out = first(wp)
+    stages = [
+        {"stage": "front-end rollouts", "scenes": b, "batch": b},
+        {"stage": "back-end on the front-end's timing", "scenes": b, "batch": b},
+    ]
+    fns = [lambda: front(s, g, key), lambda: first(wp)]
+    iters = np.asarray(out["status"].iterations).reshape(-1)
+    todo = np.flatnonzero(~np.asarray(out["status"].feasible).all(axis=-1))
+    for scale in planner.retime:
+        if todo.size == 0:
+            break
+        bucket = retry_batch(todo.size)
+        w = wp[np.concatenate([todo, np.full(bucket - todo.size, todo[0])])]
+        prog = planner._program("backend", bucket, n, scale)
+        ok = np.asarray(prog(w)["status"].feasible).all(axis=-1)[: todo.size]
+        stages.append(
+            {
+                "stage": f"retry at {scale:g} x dt",
+                "scenes": int(todo.size),
+                "batch": bucket,
+                "feasible": int(ok.sum()),
+            }
+        )
+        fns.append(lambda prog=prog, w=w: prog(w))
+        todo = todo[~ok]
+    planner.plan(starts, goals)
+    *parts, whole = _interleaved([*fns, lambda: planner.plan(starts, goals)], reps)
+    for st, t in zip(stages, parts, strict=True):
+        st["ms_per_scene"] = 1e3 * t / b
+    chunk = int(planner.solver_options.chunk) or iters.size
+    group_max = [iters[i : i + chunk].max() for i in range(0, iters.size, chunk)]
+    res = {
+        "scenes": b,
+        "reps": reps,
+        "stages": stages,
+        "plan_ms_per_scene": 1e3 * whole / b,
+        "iterations": {
+            "mean": float(iters.mean()),
+            "median": float(np.median(iters)),
+            "p90": float(np.percentile(iters, 90)),
+            "max": int(iters.max()),
+            "group": chunk,
+            "group_slowest_mean": float(np.mean(group_max)),
+        },
+    }
+    print(f"breakdown: {res}", flush=True)
     return res
 
 
@@ -358,6 +446,11 @@ def main() -> None:
         "(ipm_linear='dense') beside the default, in the same process",
     )
     ap.add_argument(
+        "--breakdown",
+        action="store_true",
+        help="speed: also time each of plan's programs alone in one call on all the scenes",
+    )
+    ap.add_argument(
         "--sizes", type=int, nargs="*", default=[3, 6, 12], help="--targets: team sizes (3, 6, 12)"
     )
     ap.add_argument(
@@ -391,7 +484,14 @@ def main() -> None:
                 _write(args.out, args.solver, time.perf_counter() - t0, sizes=results)
     else:
         batches = args.batches or ([1, 4] if args.quick else [1, 64, 256])
-        res = speed(batches, 1 if args.quick else args.reps, args.solver, args.scenes, args.dense)
+        res = speed(
+            batches,
+            1 if args.quick else args.reps,
+            args.solver,
+            args.scenes,
+            args.dense,
+            args.breakdown,
+        )
         if args.out:
             _write(args.out, args.solver, time.perf_counter() - t0, speed=res)
     print(f"\ntotal {time.perf_counter() - t0:.0f} s")

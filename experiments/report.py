@@ -43,6 +43,8 @@ __all__ = [
     "TABLES",
     "main",
     "render_document",
+    "plan_breakdown_md",
+    "alone_md",
     "plan_speed_md",
     "validation_md",
     "training_curves_md",
@@ -71,6 +73,7 @@ SOURCES = {
     },
     "training_curves": ROOT / "docs" / "results" / "training",
     "evaluate_margin0": ROOT / "docs" / "results" / "evaluate_margin0" / "results.json",
+    "alone": ROOT / "docs" / "results" / "evaluate" / "alone.json",
 }
 """The committed results files, by name (a learned baseline's is absent until one is shipped)."""
 DOCUMENTS = (ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")))
@@ -502,6 +505,66 @@ def plan_speed_md(res: dict[str, Any]) -> str:
     )
 
 
+def plan_breakdown_md(res: dict[str, Any]) -> str:
+    """One ``plan`` call's time by program (``bench_plan --breakdown``): each program alone per
+    scene of the call and as a share of the whole call, the host's remainder, and the interior
+    point's iterations."""
+    bd = res.get("speed", res)["breakdown"]
+    whole = bd["plan_ms_per_scene"]
+    lines = [
+        f"| part of one `plan` call on {bd['scenes']} scenes | scenes | batch | ms per scene of "
+        "the call | share of the call |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for st in bd["stages"]:
+        done = f" ({st['feasible']} feasible)" if "feasible" in st else ""
+        lines.append(
+            f"| {st['stage']}{done} | {st['scenes']} | {st['batch']} | "
+            f"{st['ms_per_scene']:.2f} | {100 * st['ms_per_scene'] / whole:.0f} % |"
+        )
+    rest = whole - sum(st["ms_per_scene"] for st in bd["stages"])
+    lines.append(
+        f"| the whole call less its programs (the host's part: validation, the stretching's "
+        f"bookkeeping, dispatch; and the timing's spread) | | | {rest:.2f} | "
+        f"{100 * rest / whole:.0f} % |"
+    )
+    lines.append(f"| the whole call | {bd['scenes']} | {bd['scenes']} | {whole:.2f} | 100 % |")
+    it = bd["iterations"]
+    return "\n".join(lines) + (
+        f"\n\nInterior-point iterations per trajectory on the front-end's timing: mean "
+        f"{it['mean']:.1f}, median {it['median']:g}, 90th percentile {it['p90']:g}, max "
+        f"{it['max']}; the slowest of each group of {it['group']} trajectories (how long the "
+        f"group's last, compacted stage runs, `qp.solvers.IPM_STAGES`): "
+        f"{it['group_slowest_mean']:.1f} on average. Medians of {bd['reps']} "
+        "rounds, each calling every program alone and then the whole call."
+    )
+
+
+def alone_md(res: dict[str, Any]) -> str:
+    """Each team size's test scenes with the team and with each robot alone
+    (``experiments.alone --out``)."""
+    lines = [
+        "| random scenes | scenes | success with the team | success with each robot alone | "
+        "straight line: every robot can arrive | straight line: the slowest robot's steps "
+        "(median scene) | failed with the team | of them failed alone too | steps over the "
+        "straight line, alone (mean per robot) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for c in res["cases"]:
+        lines.append(
+            f"| {c['num_robots']} robots, arena half-size {c['arena_half_size']:.2f} m, "
+            f"{c['episode_length']} steps | {c['episodes']} | {100 * c['team_success']:.1f} % | "
+            f"{100 * c['alone_success']:.1f} % | {100 * c['straight_line_feasible']:.1f} % | "
+            f"{c['straight_line_slowest_median']:g} | "
+            f"{c['team_failed']} | {c['team_failed_alone_too']} | "
+            + ("-" if c["alone_steps_over_line"] is None else f"{c['alone_steps_over_line']:.2f}")
+            + " |"
+        )
+    if "command" not in res:
+        return "\n".join(lines)
+    return "\n".join(lines) + f"\n\n`{res['command']}` ({res['policy']}): {res['seconds']} s."
+
+
 def validation_md(res: dict[str, Any]) -> str:
     """Validation success / collision-episode share per case, mean over each run's seeds at its
     validation-chosen checkpoint (``experiments.compare_validation --out``), and its command."""
@@ -603,6 +666,8 @@ TABLES: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
     "backend_targets": ("backend", backend_targets_md),
     "backend_status": ("backend", backend_status_md),
     "plan_speed": ("plan_speed", plan_speed_md),
+    "plan_breakdown": ("plan_speed", plan_breakdown_md),
+    "alone": ("alone", alone_md),
     **{name: (name, validation_md) for name in SOURCES if name.startswith("val_")},
     **{f"failures_{name[4:]}": (name, failures_md) for name in SOURCES if name.startswith("val_")},
     "training_curves": ("training_curves", training_curves_md),

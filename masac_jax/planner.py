@@ -233,6 +233,19 @@ def _check_batch(name: str, x: np.ndarray, tail: tuple[int | None, ...]) -> None
         raise ValueError(f"{name} must be finite (found NaN or inf)")
 
 
+@jax.jit
+def _merge(old: dict[str, Any], new: dict[str, Any], take: jax.Array, mask: jax.Array):
+    """``old`` (fields ``[B, ...]``) with scene ``b`` replaced by ``new``'s scene ``take[b]``
+    (fields ``[bucket, ...]``) where ``mask[b]``: one program per pair of shapes, instead of an
+    eager gather and scatter for each of the fields' arrays (docs/speed.md)."""
+
+    def pick(a: jax.Array, b: jax.Array) -> jax.Array:
+        m = mask.reshape(mask.shape + (1,) * (a.ndim - 1))
+        return jnp.where(m, b[take], a)
+
+    return jax.tree.map(pick, old, new)
+
+
 def retry_batch(n: int) -> int:
     """The batch a retry of ``n`` scenes is padded to: the smallest of 1, 2, 3, 4, 6, 8, 12, ...
     (powers of two and three quarters of them) that holds ``n``, so that few shapes compile and
@@ -411,15 +424,12 @@ class HybridPlanner:
             new = self._program("backend", bucket, n, scale)(res.waypoints[idx])
             ok = np.asarray(new["status"].feasible).all(axis=-1)[: todo.size]
             if ok.any():
-                src = np.flatnonzero(ok)
-                dst = todo[src]
-
-                def put(a, b, dst=dst, src=src):
-                    return a.at[dst].set(b[src])
-
-                res = res.replace(
-                    **{k: jax.tree.map(put, getattr(res, k), v) for k, v in new.items()}
-                )
+                take = np.zeros(res.waypoints.shape[0], np.int32)
+                take[todo[ok]] = np.flatnonzero(ok)
+                mask = np.zeros(res.waypoints.shape[0], bool)
+                mask[todo[ok]] = True
+                old = {k: getattr(res, k) for k in new}
+                res = res.replace(**_merge(old, new, jnp.asarray(take), jnp.asarray(mask)))
             todo = todo[~ok]
         return res
 

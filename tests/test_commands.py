@@ -32,10 +32,14 @@ LONG = {
         "a benchmark (minutes, against JaxMARL from the bench extra); its world is tested in "
         "test_env.py"
     ),
-    "python -m experiments.bench_plan --batches 1 64 256 --reps 3 --dense "
+    "python -m experiments.bench_plan --batches 1 64 256 --reps 3 --dense --breakdown "
     "--out docs/results/backend/speed.json": (
-        "a benchmark (about 5 min) that rewrites a committed results file; the planner is tested "
-        "in test_planner.py, the table's renderer in test_experiments.py"
+        "a benchmark (about 10 min) that rewrites a committed results file; the planner and the "
+        "breakdown are tested in test_planner.py, the tables' renderers in test_experiments.py"
+    ),
+    "python -m experiments.alone --out docs/results/evaluate/alone.json": (
+        "rewrites a committed results file (about 30 s of rollouts after the compiles); run small "
+        "in test_alone_drives_each_robot_of_a_scene_as_a_team_of_one"
     ),
     "python -m experiments.bench_qp --batches 1 64 256 --solvers auto dense --segments 50 100 "
     "200": (

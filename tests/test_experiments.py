@@ -513,6 +513,35 @@ def test_plan_speed_table_renders_ratios_and_the_command():
     assert "| 8 | 30.00 | 1.00 | 0.500 | 60.0 | 0.75 | 1 | 60.00 | 2.00 |" in md
 
 
+def test_plan_breakdown_table_gives_each_programs_share_and_the_calls_remainder():
+    """bench_plan --breakdown's table: per-scene time and share of each program, the remainder of
+    the whole call, and the iteration line."""
+    bd = {
+        "scenes": 8,
+        "reps": 2,
+        "plan_ms_per_scene": 10.0,
+        "stages": [
+            {"stage": "front-end rollouts", "scenes": 8, "batch": 8, "ms_per_scene": 1.0},
+            {"stage": "back-end", "scenes": 8, "batch": 8, "ms_per_scene": 6.0},
+            {"stage": "retry", "scenes": 3, "batch": 3, "ms_per_scene": 2.0, "feasible": 2},
+        ],
+        "iterations": {
+            "mean": 11.5,
+            "median": 11.0,
+            "p90": 15.0,
+            "max": 30,
+            "group": 64,
+            "group_slowest_mean": 30.0,
+        },
+    }
+    md = report.plan_breakdown_md({"speed": {"breakdown": bd}})
+    assert "| front-end rollouts | 8 | 8 | 1.00 | 10 % |" in md
+    assert "| retry (2 feasible) | 3 | 3 | 2.00 | 20 % |" in md
+    assert "dispatch; and the timing's spread) | | | 1.00 | 10 % |" in md
+    assert "| the whole call | 8 | 8 | 10.00 | 100 % |" in md
+    assert "mean 11.5, median 11, 90th percentile 15, max 30" in md and "64 trajectories" in md
+
+
 def test_plan_speed_refuses_batches_that_do_not_divide_the_scenes():
     from experiments import bench_plan
 
@@ -618,3 +647,37 @@ def test_training_curves_table_averages_seeds_and_cases_from_eval_csv(tmp_path):
     committed = _load_sources({"training_curves": report.SOURCES["training_curves"]})
     assert {name for name, _ in SHIPPED_CURVES} <= set(committed["training_curves"])
     assert TABLES["training_curves"] == ("training_curves", training_curves_md)
+
+
+def test_alone_drives_each_robot_of_a_scene_as_a_team_of_one():
+    """experiments.alone: a team of one is alone, so both columns agree; with two robots, each
+    robot's steps alone are those of a one-robot rollout from its own start to its own goal."""
+    from experiments.alone import alone_case
+    from masac_jax.baselines.scripted import ScriptedPolicy
+    from masac_jax.evaluate import rollout
+    from masac_jax.frontends import as_controller
+
+    base = EnvParams(num_robots=1)
+    one = alone_case(ScriptedPolicy(base), make_case("random", base, 1, episodes=4))
+    assert one["team_success"] == one["alone_success"] > 0
+    assert one["team_failed_alone_too"] == one["team_failed"]
+    case = make_case("random", base, 2, episodes=3)
+    two = alone_case(ScriptedPolicy(base), case, detail=True)
+    starts, goals = scene_batch(case)
+    p1 = case.params.replace(num_robots=1)
+    r = rollout(
+        as_controller(ScriptedPolicy(base), p1),
+        starts[2, 1:],
+        goals[2, 1:],
+        p1,
+        jax.random.PRNGKey(0),
+    )
+    reached = np.asarray(r.reached)[:, 0]
+    steps = int(reached.argmax()) + 1 if reached.any() else p1.episode_length + 1
+    assert two["alone_steps"][2][1] == steps
+    assert 0 <= two["team_failed_alone_too"] <= two["team_failed"] <= 3
+    md = report.alone_md({"cases": [two]})
+    assert (
+        f"| 2 robots, arena half-size {two['arena_half_size']:.2f} m, "
+        f"{two['episode_length']} steps | 3 |" in md
+    )

@@ -359,3 +359,26 @@ def test_backends_figure_marks_the_continuous_closest_approach(batch, tmp_path):
     fig = plotting.plot_backends({"a": res, "b": res}, tmp_path / "b.png", scene=1)
     assert len(fig.axes) == 2 and f"closest approach {dist:.3f} m" in fig.axes[1].get_title()
     assert (tmp_path / "b.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_breakdown_times_each_program_of_one_call_and_counts_its_iterations(batch):
+    """``bench_plan --breakdown``: the front-end, the back-end and one retry per stretch factor
+    still needed, on the call's own scenes, and the iteration statistics of the back-end's first
+    pass (the planner's compiled programs, so nothing compiles again)."""
+    from experiments.bench_plan import breakdown
+
+    planner, starts, goals, res = batch
+    traces = planner.traces
+    bd = breakdown(planner, np.asarray(starts), np.asarray(goals), reps=1)
+    assert planner.traces == traces
+    names = [st["stage"] for st in bd["stages"]]
+    assert names[:2] == ["front-end rollouts", "back-end on the front-end's timing"]
+    assert all(st["ms_per_scene"] > 0 for st in bd["stages"]) and bd["plan_ms_per_scene"] > 0
+    first = planner._program("backend", 4, 3)(res.waypoints)
+    infeasible = int((~np.asarray(first["status"].feasible).all(-1)).sum())
+    retries = bd["stages"][2:]
+    assert (retries[0]["scenes"] if retries else 0) == infeasible
+    assert [st["batch"] for st in retries] == [retry_batch(st["scenes"]) for st in retries]
+    iters = np.asarray(first["status"].iterations)
+    assert bd["iterations"]["mean"] == pytest.approx(float(iters.mean()))
+    assert bd["iterations"]["max"] == int(iters.max()) == bd["iterations"]["group_slowest_mean"]

@@ -1,0 +1,122 @@
+"""How much of the front-end's failure is the interaction: Table III's random scenes of each team
+size, driven by the policy with its team and by the same policy with each robot alone.
+
+    python -m experiments.alone --out docs/results/evaluate/alone.json
+
+For every test scene of ``--team-sizes`` (the scenes, worlds and rollout keys of
+``experiments.evaluate``'s Table III), each robot also drives from its own start to its own goal
+with its teammates removed (a team of one in the same arena, the same episode length and the same
+deterministic policy). A scene succeeds alone when every robot arrives alone; the straight-line
+reference (``experiments.reference``) says when every robot could. The team's failed scenes that
+also fail alone are lost to the policy's own driving; the others to the interaction.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from experiments._cli import command, parser
+from experiments.cases import Case, make_case, scene_batch
+from experiments.evaluate import DEFAULT_TEAM_SIZES
+from experiments.reference import straight_line_reference
+
+__all__ = ["alone_case", "main"]
+
+
+def _first_arrival(reached: np.ndarray) -> np.ndarray:
+    """``[E, N]`` the first step after which each robot is within its goal (``T + 1`` if never)
+    of ``reached [E, T, N]``."""
+    t = reached.shape[1]
+    return np.where(reached.any(axis=1), reached.argmax(axis=1) + 1, t + 1)
+
+
+def alone_case(frontend: Any, case: Case, detail: bool = False) -> dict[str, Any]:
+    """``case`` (random scenes) driven by ``frontend`` with the team and with each robot alone:
+    the share of scenes where every robot arrives in each, where the straight line lets every
+    robot arrive (and the median over scenes of the slowest robot's straight-line steps), the
+    team's failed scenes and how many of them also fail alone, and the mean
+    steps a robot alone takes above its straight line (robots that arrive). ``detail`` adds each
+    robot's first step within its goal alone (``alone_steps`` ``[E][N]``, ``T + 1``: never)."""
+    from experiments.evaluation import _episodes_fn, _rollout_keys
+    from masac_jax.frontends import as_controller
+
+    starts, goals = scene_batch(case)
+    e, n = starts.shape[:2]
+    params = case.params.replace(**(getattr(frontend, "env_fields", None) or {}))
+    t = int(params.episode_length)
+    team = jax.jit(_episodes_fn(as_controller(frontend, params), params))
+    _, m = team(starts, goals, _rollout_keys(e))
+    team_ok = np.asarray(m["success"]).astype(bool)
+    one = params.replace(num_robots=1)
+    solo = jax.jit(_episodes_fn(as_controller(frontend, one), one))
+    r, _ = solo(starts.reshape(e * n, 1, 2), goals.reshape(e * n, 1, 2), _rollout_keys(e * n))
+    steps = _first_arrival(np.asarray(r.reached)).reshape(e, n)
+    alone_ok = (steps <= t).all(axis=-1)
+    line = straight_line_reference(starts, goals, params)["steps"]  # [E, N]
+    arrived = steps <= t
+    out = {
+        **case.describe(),
+        "team_success": float(team_ok.mean()),
+        "alone_success": float(alone_ok.mean()),
+        "straight_line_feasible": float((line <= t).all(axis=-1).mean()),
+        "straight_line_slowest_median": float(np.median(line.max(axis=-1))),
+        "team_failed": int((~team_ok).sum()),
+        "team_failed_alone_too": int((~team_ok & ~alone_ok).sum()),
+        "alone_steps_over_line": float((steps - line)[arrived].mean()) if arrived.any() else None,
+    }
+    if detail:
+        out["alone_steps"] = steps.tolist()
+    return out
+
+
+def _parser():
+    ap = parser("alone", __doc__)
+    ap.add_argument("--team-sizes", type=int, nargs="+", default=list(DEFAULT_TEAM_SIZES))
+    ap.add_argument("--episodes", type=int, default=500, help="scenes per team size (Table III's)")
+    ap.add_argument(
+        "--policy-dir", default=None, help="a Policy.save directory (default: the shipped policy)"
+    )
+    ap.add_argument("--out", default=None, help="write the results as JSON here")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    args = _parser().parse_args(argv)
+    if args.episodes < 1 or any(n < 1 for n in args.team_sizes):
+        raise ValueError(
+            f"--episodes and --team-sizes must be >= 1, got {args.episodes} and {args.team_sizes}"
+        )
+    from masac_jax.frontends import load_frontend
+
+    t0 = time.perf_counter()
+    policy, label = load_frontend("pretrained" if args.policy_dir is None else args.policy_dir)
+    base = policy.env_params(1)
+    cases = []
+    for n in args.team_sizes:
+        cases.append(alone_case(policy, make_case("random", base, n, episodes=args.episodes)))
+        print(json.dumps(cases[-1]), flush=True)
+    res = {
+        "command": " ".join(
+            ["python -m experiments.alone", *(sys.argv[1:] if argv is None else argv)]
+        ),
+        "policy": label,
+        "seconds": round(time.perf_counter() - t0),
+        "cases": cases,
+    }
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
+    return res
+
+
+cli = command(main)
+
+if __name__ == "__main__":
+    cli()
