@@ -27,7 +27,12 @@ from experiments.cases import Case, make_case, scene_batch
 from experiments.evaluate import DEFAULT_TEAM_SIZES
 from experiments.reference import straight_line_reference
 
-__all__ = ["alone_case", "main"]
+__all__ = ["SLACK_BINS", "alone_case", "main"]
+
+SLACK_BINS = (0.0, 0.8, 0.86, 0.92, 1.0)
+"""Edges of the bins of a scene's slowest straight line as a fraction of the episode length
+(40, 43, 46 and 50 steps of the 3-robot world's 50); the last bin holds the scenes whose
+slowest straight line takes more than the episode too."""
 
 
 def _first_arrival(reached: np.ndarray) -> np.ndarray:
@@ -41,8 +46,10 @@ def alone_case(frontend: Any, case: Case, detail: bool = False) -> dict[str, Any
     """``case`` (random scenes) driven by ``frontend`` with the team and with each robot alone:
     the share of scenes where every robot arrives in each, where the straight line lets every
     robot arrive (and the median over scenes of the slowest robot's straight-line steps), the
-    team's failed scenes and how many of them also fail alone, and the mean
-    steps a robot alone takes above its straight line (robots that arrive). ``detail`` adds each
+    team's failed scenes and how many of them also fail alone, the mean
+    steps a robot alone takes above its straight line (robots that arrive), and both successes in
+    each bin of ``SLACK_BINS`` (``by_slack``: the scenes by how much of the episode their slowest
+    robot's straight line takes). ``detail`` adds each
     robot's first step within its goal alone (``alone_steps`` ``[E][N]``, ``T + 1``: never)."""
     from experiments.evaluation import _episodes_fn, _rollout_keys
     from masac_jax.frontends import as_controller
@@ -71,6 +78,20 @@ def alone_case(frontend: Any, case: Case, detail: bool = False) -> dict[str, Any
         "team_failed_alone_too": int((~team_ok & ~alone_ok).sum()),
         "alone_steps_over_line": float((steps - line)[arrived].mean()) if arrived.any() else None,
     }
+    frac = line.max(axis=-1) / t
+    out["by_slack"] = []
+    for i, (lo, hi) in enumerate(zip(SLACK_BINS[:-1], SLACK_BINS[1:], strict=True)):
+        last = i == len(SLACK_BINS) - 2
+        sel = (frac >= lo) & ((frac < hi) | last)
+        out["by_slack"].append(
+            {
+                "from": lo,
+                "to": None if last else hi,
+                "scenes": int(sel.sum()),
+                "team_success": float(team_ok[sel].mean()) if sel.any() else None,
+                "alone_success": float(alone_ok[sel].mean()) if sel.any() else None,
+            }
+        )
     if detail:
         out["alone_steps"] = steps.tolist()
     return out

@@ -45,6 +45,7 @@ __all__ = [
     "render_document",
     "plan_breakdown_md",
     "alone_md",
+    "alone_slack_md",
     "plan_speed_md",
     "validation_md",
     "training_curves_md",
@@ -565,6 +566,37 @@ def alone_md(res: dict[str, Any]) -> str:
     return "\n".join(lines) + f"\n\n`{res['command']}` ({res['policy']}): {res['seconds']} s."
 
 
+def alone_slack_md(res: dict[str, Any]) -> str:
+    """Success with the team and alone by the scene's slack: the bins of ``by_slack``
+    (``experiments.alone --out``), the slowest robot's straight line as a share of the
+    episode."""
+    bins = res["cases"][0]["by_slack"]
+
+    def head(b: dict[str, Any]) -> str:
+        lo, hi = round(100 * b["from"]), b["to"]
+        if lo == 0:
+            return f"under {round(100 * hi)} % of the episode"
+        return f"{lo} % and over" if hi is None else f"{lo} to {round(100 * hi)} %"
+
+    lines = [
+        "| team (with the team / alone, and the bin's scenes) | "
+        + " | ".join(head(b) for b in bins)
+        + " |",
+        "|---|" + "---:|" * len(bins),
+    ]
+    for c in res["cases"]:
+        cells = [
+            "-"
+            if b["scenes"] == 0
+            else f"{100 * b['team_success']:.1f} / {100 * b['alone_success']:.1f} % ({b['scenes']})"
+            for b in c["by_slack"]
+        ]
+        lines.append(
+            f"| {c['num_robots']} robots, {c['episodes']} scenes | " + " | ".join(cells) + " |"
+        )
+    return "\n".join(lines)
+
+
 def validation_md(res: dict[str, Any]) -> str:
     """Validation success / collision-episode share per case, mean over each run's seeds at its
     validation-chosen checkpoint (``experiments.compare_validation --out``), and its command."""
@@ -668,6 +700,7 @@ TABLES: dict[str, tuple[str, Callable[[dict[str, Any]], str]]] = {
     "plan_speed": ("plan_speed", plan_speed_md),
     "plan_breakdown": ("plan_speed", plan_breakdown_md),
     "alone": ("alone", alone_md),
+    "alone_slack": ("alone", alone_slack_md),
     **{name: (name, validation_md) for name in SOURCES if name.startswith("val_")},
     **{f"failures_{name[4:]}": (name, failures_md) for name in SOURCES if name.startswith("val_")},
     "training_curves": ("training_curves", training_curves_md),

@@ -676,6 +676,12 @@ def test_alone_drives_each_robot_of_a_scene_as_a_team_of_one():
     steps = int(reached.argmax()) + 1 if reached.any() else p1.episode_length + 1
     assert two["alone_steps"][2][1] == steps
     assert 0 <= two["team_failed_alone_too"] <= two["team_failed"] <= 3
+    bins = [b for b in two["by_slack"] if b["scenes"]]
+    assert sum(b["scenes"] for b in two["by_slack"]) == 3
+    for key in ("team_success", "alone_success"):
+        assert sum(b["scenes"] * b[key] for b in bins) == pytest.approx(3 * two[key])
+    slack = report.alone_slack_md({"cases": [two]})
+    assert "| 2 robots, 3 scenes |" in slack and "under 80 % of the episode" in slack
     md = report.alone_md({"cases": [two]})
     assert (
         f"| 2 robots, arena half-size {two['arena_half_size']:.2f} m, "
