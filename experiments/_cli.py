@@ -4,18 +4,21 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 __all__ = [
     "CORRIDORS",
     "add_solver",
     "command",
+    "command_line",
     "parser",
     "retime_option",
     "run_cli",
     "solver_options",
     "split_names",
     "validate_names",
+    "write_json",
 ]
 
 
@@ -94,6 +97,22 @@ def validate_names(kind: str, names: Sequence[str], valid: Sequence[str]) -> lis
     if not names:
         raise ValueError(f"no {kind} given; valid: {list(valid)}")
     return list(dict.fromkeys(names))
+
+
+def command_line(prog: str, argv: Sequence[str] | None = None) -> str:
+    """The command a results file names: ``python -m experiments.PROG`` and ``argv`` (default:
+    this process's arguments)."""
+    import sys
+
+    return " ".join([f"python -m experiments.{prog}", *(sys.argv[1:] if argv is None else argv)])
+
+
+def write_json(path: str | Path, doc: dict[str, Any]) -> None:
+    """``doc`` as a results file at ``path`` (its folder made if missing; one-space indent)."""
+    import json
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(doc, indent=1) + "\n")
 
 
 def run_cli(main: Callable[[list[str] | None], Any], argv: list[str] | None = None) -> Any:

@@ -14,15 +14,13 @@ also fail alone are lost to the policy's own driving; the others to the interact
 from __future__ import annotations
 
 import json
-import sys
 import time
-from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
 
-from experiments._cli import command, parser
+from experiments._cli import command, command_line, parser, write_json
 from experiments.cases import Case, make_case, scene_batch
 from experiments.evaluate import DEFAULT_TEAM_SIZES
 from experiments.reference import straight_line_reference
@@ -35,13 +33,6 @@ SLACK_BINS = (0.0, 0.8, 0.86, 0.92, 1.0)
 slowest straight line takes more than the episode too."""
 
 
-def _first_arrival(reached: np.ndarray) -> np.ndarray:
-    """``[E, N]`` the first step after which each robot is within its goal (``T + 1`` if never)
-    of ``reached [E, T, N]``."""
-    t = reached.shape[1]
-    return np.where(reached.any(axis=1), reached.argmax(axis=1) + 1, t + 1)
-
-
 def alone_case(frontend: Any, case: Case, detail: bool = False) -> dict[str, Any]:
     """``case`` (random scenes) driven by ``frontend`` with the team and with each robot alone:
     the share of scenes where every robot arrives in each, where the straight line lets every
@@ -51,23 +42,28 @@ def alone_case(frontend: Any, case: Case, detail: bool = False) -> dict[str, Any
     each bin of ``SLACK_BINS`` (``by_slack``: the scenes by how much of the episode their slowest
     robot's straight line takes). ``detail`` adds each
     robot's first step within its goal alone (``alone_steps`` ``[E][N]``, ``T + 1``: never)."""
-    from experiments.evaluation import _episodes_fn, _rollout_keys
+    from experiments.evaluation import (
+        Method,
+        _episodes_fn,
+        _first_arrival,
+        _rollout_keys,
+        observed_world,
+        run_episodes,
+    )
     from masac_jax.frontends import as_controller
 
+    team_ok = run_episodes(Method("team", "", frontend), case).metrics["success"].astype(bool)
     starts, goals = scene_batch(case)
     e, n = starts.shape[:2]
-    params = case.params.replace(**(getattr(frontend, "env_fields", None) or {}))
+    params = observed_world(frontend, case.params)
     t = int(params.episode_length)
-    team = jax.jit(_episodes_fn(as_controller(frontend, params), params))
-    _, m = team(starts, goals, _rollout_keys(e))
-    team_ok = np.asarray(m["success"]).astype(bool)
     one = params.replace(num_robots=1)
     solo = jax.jit(_episodes_fn(as_controller(frontend, one), one))
     r, _ = solo(starts.reshape(e * n, 1, 2), goals.reshape(e * n, 1, 2), _rollout_keys(e * n))
-    steps = _first_arrival(np.asarray(r.reached)).reshape(e, n)
-    alone_ok = (steps <= t).all(axis=-1)
-    line = straight_line_reference(starts, goals, params)["steps"]  # [E, N]
+    steps = _first_arrival(np.asarray(r.reached), never=t + 1).reshape(e, n)
     arrived = steps <= t
+    alone_ok = arrived.all(axis=-1)
+    line = straight_line_reference(starts, goals, params)["steps"]  # [E, N]
     out = {
         **case.describe(),
         "team_success": float(team_ok.mean()),
@@ -124,16 +120,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         cases.append(alone_case(policy, make_case("random", base, n, episodes=args.episodes)))
         print(json.dumps(cases[-1]), flush=True)
     res = {
-        "command": " ".join(
-            ["python -m experiments.alone", *(sys.argv[1:] if argv is None else argv)]
-        ),
+        "command": command_line("alone", argv),
         "policy": label,
         "seconds": round(time.perf_counter() - t0),
         "cases": cases,
     }
     if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
+        write_json(args.out, res)
     return res
 
 

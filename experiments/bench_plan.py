@@ -30,10 +30,8 @@ with the world's rows but no separation rows (what the separation rows alone cos
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import sys
 import time
 
 import jax
@@ -42,7 +40,7 @@ import numpy as np
 
 import qp
 from envs import EnvParams, MultiRobotEnv, scenarios
-from experiments._cli import CORRIDORS
+from experiments._cli import CORRIDORS, command_line, write_json
 from masac_jax.baselines.orca import world_config
 from masac_jax.evaluate import EVAL_SEED
 from masac_jax.planner import HybridPlanner, PlanResult
@@ -167,16 +165,13 @@ def speed(
 def breakdown(planner: HybridPlanner, starts: np.ndarray, goals: np.ndarray, reps: int) -> dict:
     """Where one ``planner.plan(starts, goals)`` call on all the scenes goes: each of its jitted
     programs timed alone on that call's own inputs (the front-end's rollouts, the back-end on the
-    front-end's timing, then each stretch factor's retry on the scenes still infeasible, padded to
-    ``retry_batch``) and the whole call, after a warm-up, medians of ``reps`` rounds that call
-    each in turn; and the
+    front-end's timing, then each of the stretching's solves, ``HybridPlanner.retries``) and the
+    whole call, after a warm-up, medians of ``reps`` rounds that call each in turn; and the
     interior point's iterations per trajectory, with the mean over the solver's groups
     (``SolverOptions.chunk`` trajectories) of each group's slowest, which sets how long the
     group's last, compacted stage runs (``qp.solvers.IPM_STAGES``).
     The whole call's time above the sum of its programs' is the host's part (validation,
     stretching's bookkeeping, dispatch)."""
-    from masac_jax.planner import retry_batch
-
     b, n = starts.shape[:2]
     s, g, key = jnp.asarray(starts), jnp.asarray(goals), jax.random.PRNGKey(0)
     front = planner._program("plan", b, n)
@@ -189,24 +184,16 @@ def breakdown(planner: HybridPlanner, starts: np.ndarray, goals: np.ndarray, rep
     ]
     fns = [lambda: front(s, g, key), lambda: first(wp)]
     iters = np.asarray(out["status"].iterations).reshape(-1)
-    todo = np.flatnonzero(~np.asarray(out["status"].feasible).all(axis=-1))
-    for scale in planner.retime:
-        if todo.size == 0:
-            break
-        bucket = retry_batch(todo.size)
-        w = wp[np.concatenate([todo, np.full(bucket - todo.size, todo[0])])]
-        prog = planner._program("backend", bucket, n, scale)
-        ok = np.asarray(prog(w)["status"].feasible).all(axis=-1)[: todo.size]
+    for r in planner.retries(wp, out["status"].feasible):
         stages.append(
             {
-                "stage": f"retry at {scale:g} x dt",
-                "scenes": int(todo.size),
-                "batch": bucket,
-                "feasible": int(ok.sum()),
+                "stage": f"retry at {r.scale:g} x dt",
+                "scenes": int(r.todo.size),
+                "batch": int(r.idx.size),
+                "feasible": int(r.ok.sum()),
             }
         )
-        fns.append(lambda prog=prog, w=w: prog(w))
-        todo = todo[~ok]
+        fns.append(lambda prog=r.program, w=wp[r.idx]: prog(w))
     planner.plan(starts, goals)
     *parts, whole = _interleaved([*fns, lambda: planner.plan(starts, goals)], reps)
     for st, t in zip(stages, parts, strict=True):
@@ -410,10 +397,9 @@ def _separation_figure(
 def _write(path: str, solver: str | None, seconds: float, **results) -> None:
     """The results file of either mode: the command, scenes' key, solver, machine and time."""
     import platform
-    from pathlib import Path
 
     doc = {
-        "command": " ".join(["python -m experiments.bench_plan", *sys.argv[1:]]),
+        "command": command_line("bench_plan"),
         "seed": SEED,
         "solver": solver or qp.SolverOptions().solver,
         "device": jax.devices()[0].device_kind,
@@ -422,8 +408,7 @@ def _write(path: str, solver: str | None, seconds: float, **results) -> None:
         "seconds": round(seconds),
         **results,
     }
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(doc, indent=1) + "\n")
+    write_json(path, doc)
 
 
 def main() -> None:

@@ -18,13 +18,11 @@ before any of them is evaluated on the test scenes.
 
 from __future__ import annotations
 
-import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
-from experiments._cli import command, parser
+from experiments._cli import command, command_line, parser, write_json
 from experiments.export_policy import case_metrics, select_on_validation
 from masac_jax.evaluate import CASES, STALL_SPEED, STALL_WINDOW
 from masac_jax.policy import load_policies
@@ -136,13 +134,10 @@ def main(argv: list[str] | None = None) -> dict:
             if args.failures
             else ""
         ),
-        "command": " ".join(
-            ["python -m experiments.compare_validation", *(sys.argv[1:] if argv is None else argv)]
-        ),
+        "command": command_line("compare_validation", argv),
         **compare(args.run_dirs, cases, args.failures),
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(doc, indent=1) + "\n")
+    write_json(args.out, doc)
     print(f"wrote {args.out}")
     return doc
 

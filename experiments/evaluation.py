@@ -175,14 +175,19 @@ def _episodes_fn(controller, params):
     return run
 
 
+def observed_world(frontend: Any, params: Any) -> Any:
+    """``params`` with a ``Policy``'s ``env_fields`` (the world it observes); as given for any
+    other front-end."""
+    fields = getattr(frontend, "env_fields", None)
+    return params.replace(**fields) if fields else params
+
+
 def run_episodes(method: Method, case: Case) -> Episodes:
     """``method`` on every scene of ``case``, in one jitted program."""
     from masac_jax.frontends import as_controller
 
     starts, goals = scene_batch(case)
-    params = case.params
-    if getattr(method.frontend, "env_fields", None):  # a Policy: the world it observes
-        params = params.replace(**method.frontend.env_fields)
+    params = observed_world(method.frontend, case.params)
     run = _episodes_fn(as_controller(method.frontend, params), params)
     r, m = jax.jit(run)(starts, goals, _rollout_keys(case.episodes))
     r, m = jax.tree.map(np.asarray, (r, m))
@@ -217,10 +222,11 @@ def large_team(method: Method, case: Case) -> dict[str, Any]:
     }
 
 
-def _first_arrival(reached: np.ndarray) -> np.ndarray:
-    """Steps to first arrival ``[..., N]`` of ``reached [..., T, N]`` (``T`` if never)."""
+def _first_arrival(reached: np.ndarray, never: int | None = None) -> np.ndarray:
+    """Steps to first arrival ``[..., N]`` of ``reached [..., T, N]`` (``never``, default ``T``,
+    if never)."""
     t = reached.shape[-2]
-    return np.where(reached.any(-2), reached.argmax(-2) + 1, t)
+    return np.where(reached.any(-2), reached.argmax(-2) + 1, t if never is None else never)
 
 
 def summarize(ep: Episodes) -> dict[str, Any]:

@@ -21,9 +21,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -44,7 +44,15 @@ RETIME = (1.1, 1.25, 1.5)
 PLAN_FORMAT = "masac_jax.PlanResult/1"
 """The ``format`` entry of a file written by ``PlanResult.save``."""
 
-__all__ = ["PLAN_FORMAT", "RETIME", "HybridPlanner", "PlanResult", "hold_at_goal", "retry_batch"]
+__all__ = [
+    "PLAN_FORMAT",
+    "RETIME",
+    "HybridPlanner",
+    "PlanResult",
+    "Retry",
+    "hold_at_goal",
+    "retry_batch",
+]
 
 
 @struct.dataclass
@@ -246,6 +254,23 @@ def _merge(old: dict[str, Any], new: dict[str, Any], take: jax.Array, mask: jax.
     return jax.tree.map(pick, old, new)
 
 
+class Retry(NamedTuple):
+    """One solve of the stretching (``HybridPlanner.retries``)."""
+
+    scale: float
+    """The factor on ``dt``."""
+    todo: np.ndarray
+    """``[S]`` the scenes not feasible before it."""
+    ok: np.ndarray
+    """``[S]`` bool: those that it made feasible."""
+    idx: np.ndarray
+    """``[retry_batch(S)]`` the scenes it solved: ``todo``, padded with its first."""
+    program: Callable
+    """The back-end program at ``scale`` for ``idx``'s batch."""
+    new: dict[str, Any]
+    """Its back-end fields, ``[retry_batch(S), ...]``."""
+
+
 def retry_batch(n: int) -> int:
     """The batch a retry of ``n`` scenes is padded to: the smallest of 1, 2, 3, 4, 6, 8, 12, ...
     (powers of two and three quarters of them) that holds ``n``, so that few shapes compile and
@@ -412,26 +437,36 @@ class HybridPlanner:
     def _retimed(self, res: PlanResult) -> PlanResult:
         """``res`` with every scene that is not feasible planned again on stretched time (the
         first factor of ``retime`` that makes it feasible; module doc)."""
+        for r in self.retries(res.waypoints, res.status.feasible):
+            if r.ok.any():
+                take = np.zeros(res.waypoints.shape[0], np.int32)
+                take[r.todo[r.ok]] = np.flatnonzero(r.ok)
+                mask = np.zeros(res.waypoints.shape[0], bool)
+                mask[r.todo[r.ok]] = True
+                old = {k: getattr(res, k) for k in r.new}
+                res = res.replace(**_merge(old, r.new, jnp.asarray(take), jnp.asarray(mask)))
+        return res
+
+    def retries(self, waypoints: jax.Array, feasible: jax.Array) -> Iterator[Retry]:
+        """The stretching's solves of ``waypoints [B, N, T+1, 2]`` whose back-end gave
+        ``feasible [B, N]``: for each factor of ``retime`` in turn, while scenes remain that are
+        not feasible, the back-end on those scenes' waypoints at that factor, padded to
+        ``retry_batch`` (none unless the back-end is ``min_snap_corridor`` with the world's
+        dynamics). ``plan`` and ``smooth`` merge them (``_retimed``); ``bench_plan --breakdown``
+        times them."""
         if not self.retime or self.backend != "min_snap_corridor" or not self.options.dynamics:
-            return res
-        todo = np.flatnonzero(~np.asarray(res.status.feasible).all(axis=-1))
-        n = res.waypoints.shape[1]
+            return
+        todo = np.flatnonzero(~np.asarray(feasible).all(axis=-1))
+        n = waypoints.shape[1]
         for scale in self.retime:
             if todo.size == 0:
-                break
-            bucket = retry_batch(todo.size)
-            idx = np.concatenate([todo, np.full(bucket - todo.size, todo[0])])
-            new = self._program("backend", bucket, n, scale)(res.waypoints[idx])
+                return
+            idx = np.concatenate([todo, np.full(retry_batch(todo.size) - todo.size, todo[0])])
+            program = self._program("backend", idx.size, n, scale)
+            new = program(waypoints[idx])
             ok = np.asarray(new["status"].feasible).all(axis=-1)[: todo.size]
-            if ok.any():
-                take = np.zeros(res.waypoints.shape[0], np.int32)
-                take[todo[ok]] = np.flatnonzero(ok)
-                mask = np.zeros(res.waypoints.shape[0], bool)
-                mask[todo[ok]] = True
-                old = {k: getattr(res, k) for k in new}
-                res = res.replace(**_merge(old, new, jnp.asarray(take), jnp.asarray(mask)))
+            yield Retry(scale, todo, ok, idx, program, new)
             todo = todo[~ok]
-        return res
 
     def _program(self, kind: str, batch: int, n: int, scale: float = 1.0) -> Callable:
         """The jitted program of one kind and input shape: ``"plan"`` (the front-end's rollouts:
