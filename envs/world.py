@@ -103,6 +103,16 @@ class EnvParams:
     observe_neighbor_gap: bool = struct.field(pytree_node=False, default=False)
     """Add each neighbour's gap ``|p_j - p_i| - safe_distance`` to its observation slot (the
     distance a network would otherwise have to compute from the relative position)."""
+    observe_time_left: bool = struct.field(pytree_node=False, default=False)
+    """Add the steps left in the episode to the observation, as ``min(episode_length - time,
+    time_left_horizon) / time_left_horizon`` (1: at least the horizon left, 0: the last step
+    taken; a rollout run past ``episode_length`` reads 0 from the limit on). With it the time
+    limit is part of what a robot sees, so a learner may treat it as a true terminal
+    (``TrainConfig.time_limit_terminal``; our addition, the paper observes no time)."""
+    time_left_horizon: int = struct.field(pytree_node=False, default=50)
+    """Steps at and beyond which ``observe_time_left`` reads 1 (static). Counted in steps, not
+    as a share of the episode, so that "50 steps left" reads the same in an 80-step training
+    episode and a 50-step evaluation one."""
     global_state_velocities: bool = struct.field(pytree_node=False, default=False)
     """Add all velocities to the critic's global state (paper, Eq. (12): positions and goals)."""
     goal_reward: float = 1.0
@@ -120,6 +130,11 @@ class EnvParams:
     cases): the margin term replaces the progress term, so entering the margin also forfeits the
     progress reward; 1: the margin term is added to it (with ``margin_slope * r_th =
     -margin_penalty`` the reward is then continuous at the margin's edge)."""
+    timeout_penalty: float = 0.0
+    """Added, on the step that reaches the time limit, to the reward of every active robot not
+    within ``goal_radius`` (0: none, the paper's reward). With ``observe_time_left`` and
+    ``TrainConfig.time_limit_terminal`` it makes arriving before the limit worth more than
+    arriving just after it (our addition)."""
     goal_first: bool = struct.field(pytree_node=False, default=True)
     """Eq. (13)'s case order: the goal reward wins over the collision penalty (paper). ``False``
     puts the collision case first, so a robot parked on its goal still pays for being hit."""
@@ -154,8 +169,8 @@ def obs_layout(params: EnvParams) -> dict[str, slice]:
 
     ``relative``: ``index`` (if observed), ``vel``, ``goal_rel``, ``walls`` (distances to the +x,
     -x, +y, -y walls), ``neighbors`` (k slots of [rel_pos(2), rel_vel(2) and gap(1) if observed,
-    mask(1)]),
-    ``r_safe``. ``paper``: ``index``, ``vel``, ``pos``, ``goal_rel``, ``neighbors``, ``r_safe``.
+    mask(1)]), ``time_left`` (if observed), ``r_safe``. ``paper``: ``index``, ``vel``, ``pos``,
+    ``goal_rel``, ``neighbors``, ``time_left`` (if observed), ``r_safe``.
     """
     out, o = {}, 0
 
@@ -173,6 +188,8 @@ def obs_layout(params: EnvParams) -> dict[str, slice]:
         add("goal_rel", 2)
         add("walls", 4)
     add("neighbors", params.num_neighbors * _slot_width(params))
+    if params.observe_time_left:
+        add("time_left", 1)
     add("r_safe", 1)
     return out
 
@@ -210,7 +227,8 @@ def validate_params(params: EnvParams) -> None:
         if not bool(np.all(ok(np.asarray(value)))):
             raise ValueError(f"EnvParams.{name} must be {want}, got {value!r}")
 
-    for name in ("num_robots", "min_team_size", "num_neighbors", "index_slots", "episode_length"):
+    ints = ("num_robots", "min_team_size", "num_neighbors", "index_slots", "episode_length")
+    for name in ints + ("time_left_horizon",):
         if not _is_int(getattr(params, name)):
             raise TypeError(
                 f"EnvParams.{name} must be an int, got {type(getattr(params, name)).__name__}"
@@ -219,6 +237,7 @@ def validate_params(params: EnvParams) -> None:
     check("num_neighbors", lambda v: v >= 0, ">= 0")
     check("index_slots", lambda v: v >= 0, ">= 0")
     check("episode_length", lambda v: v >= 1, ">= 1")
+    check("time_left_horizon", lambda v: v >= 1, ">= 1")
     if not 0 <= params.min_team_size <= params.num_robots:
         raise ValueError(
             f"EnvParams.min_team_size must be in [0, num_robots={params.num_robots}] "
@@ -245,6 +264,7 @@ def validate_params(params: EnvParams) -> None:
         "margin_penalty",
         "margin_slope",
         "progress_scale",
+        "timeout_penalty",
     ):
         check(name, np.isfinite, "finite")
     check("margin_progress", lambda v: (v >= 0) & (v <= 1), "in [0, 1]")
@@ -587,6 +607,8 @@ class MultiRobotEnv:
             reward = jnp.where(
                 collide, params.collision_penalty, jnp.where(reached, params.goal_reward, shaped)
             )
+        timed_out = (new.time == params.episode_length) & ~reached
+        reward = reward + jnp.where(timed_out, params.timeout_penalty, 0.0)
         reward = jnp.where(act, reward, 0.0)
         pair_collide = jnp.triu(dist < params.safe_distance, k=1)
         info = {
@@ -606,9 +628,10 @@ class MultiRobotEnv:
         clipped to ``goal_obs_clip``), distances to the +x, -x, +y and -y walls (clipped to
         ``sensing_radius``), the k nearest *visible* other robots (active and within
         ``sensing_radius``, nearest first: relative position ``p_j - p_i``, relative velocity if
-        enabled, a 1/0 mask; missing slots are zero), ``safe_distance``. ``paper`` layout: index
-        code, own velocity, own absolute position, goal offset, the k neighbour slots,
-        ``safe_distance`` (see ``obs_layout``).
+        enabled, a 1/0 mask; missing slots are zero), the steps left (if ``observe_time_left``),
+        ``safe_distance``. ``paper`` layout: index code, own velocity, own absolute position, goal
+        offset, the k neighbour slots, the steps left (if observed), ``safe_distance`` (see
+        ``obs_layout``).
         """
         return self._observe(state, params, pairwise_distance(state.pos, state.active))
 
@@ -639,6 +662,9 @@ class MultiRobotEnv:
             parts.append(jnp.minimum(walls, params.sensing_radius))
         if k:
             parts.append(self._neighbor_slots(state, params, dist))
+        if params.observe_time_left:
+            left = jnp.clip(params.episode_length - state.time, 0, params.time_left_horizon)
+            parts.append(jnp.full((n, 1), left / params.time_left_horizon, jnp.float32))
         parts.append(jnp.full((n, 1), params.safe_distance, jnp.float32))
         obs = jnp.concatenate([p.astype(jnp.float32) for p in parts], axis=-1)
         return jnp.where(act[:, None], obs, 0.0)

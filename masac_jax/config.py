@@ -154,6 +154,11 @@ class TrainConfig:
     value of a colliding step is its reward alone, so a collision also forfeits the goal reward
     still to come; the robot drives on in the world (our addition; the paper bootstraps through
     collisions). With the ``team`` critic, any robot's collision ends the team's bootstrap."""
+    time_limit_terminal: bool = False
+    """The time limit ends the TD target's bootstrap, as a true terminal does (the replay stores
+    ``terminated | truncated``). Only with ``env.observe_time_left``, where the steps left are
+    part of what the robots see and so of the state the critic values; without it a truncation
+    bootstraps (gymnax's convention, the paper's reading). Our addition."""
     grad_clip: float = 0.0
     """Global-norm gradient clip for all networks (0: off)."""
     curriculum_env_steps: int = 0
@@ -286,6 +291,11 @@ class TrainConfig:
             )
         if self.critic not in CRITICS:
             raise ValueError(f"TrainConfig.critic must be one of {CRITICS}, got {self.critic!r}")
+        if self.time_limit_terminal and not self.env.observe_time_left:
+            raise ValueError(
+                "TrainConfig.time_limit_terminal=True needs env.observe_time_left=True: without "
+                "the steps left in the observation the time limit is not part of the state"
+            )
         lo, hi = self.env.team_range
         if self.critic not in LOCAL_CRITICS and lo != hi:
             raise ValueError(

@@ -55,6 +55,8 @@ OBS_FIELDS = (
     "sensing_radius",
     "goal_obs_clip",
     "safe_distance",
+    "observe_time_left",
+    "time_left_horizon",
 )
 """EnvParams fields that change what a robot observes; a policy fixes them."""
 DYNAMICS_FIELDS = ("dt", "damping", "max_accel", "max_speed")

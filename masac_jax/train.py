@@ -121,7 +121,7 @@ def make_train(
             action=action,
             reward=reward,
             next_obs=info["final_obs"],
-            terminated=term,
+            terminated=(term | trunc) if config.time_limit_terminal else term,
             pos=ts.env_state.pos,
             vel=ts.env_state.vel,
             next_pos=final.pos,

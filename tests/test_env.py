@@ -1111,6 +1111,54 @@ def test_infinite_radius_never_sees_inactive_slots_or_itself(n):
     assert not nb[:2, 1:].any() and not nb[2:].any()
 
 
+# ------------------------------------------------------------------ the steps left
+def test_time_left_observation_counts_down_the_steps_left_in_steps_not_shares():
+    """``observe_time_left`` adds one column before ``r_safe``: ``min(T - t, H) / H`` for every
+    active slot (0 in the inactive ones), 1 while at least H steps are left and 0 once the limit
+    is reached, so an 80-step and a 50-step episode read the same 50 steps before their end. Off,
+    the layout has no such column."""
+    assert "time_left" not in obs_layout(EnvParams())
+    for mode in ("relative", "paper"):
+        p = EnvParams(num_robots=4, obs_mode=mode, episode_length=80, observe_time_left=True)
+        base = obs_layout(p.replace(observe_time_left=False))
+        lay = obs_layout(p)
+        assert lay["time_left"] == slice(base["r_safe"].start, base["r_safe"].start + 1)
+        assert lay["r_safe"].start == lay["time_left"].stop
+        assert obs_dim(p) == base["r_safe"].stop + 1
+    p = EnvParams(num_robots=4, episode_length=80, observe_time_left=True, time_left_horizon=50)
+    short = p.replace(episode_length=50)
+    s, g = scenarios.random(jax.random.key(3), 4)
+    active = np.array([True, True, True, False])
+    col = obs_layout(p)["time_left"]
+    for t in (0, 29, 30, 31, 55, 79, 80):
+        obs = np.asarray(ENV.get_obs(make_state(s, g, time=t, active=active), p))
+        want = min(80 - t, 50) / 50
+        np.testing.assert_allclose(obs[:3, col], want, atol=1e-7)
+        assert not obs[3].any()
+        same = np.asarray(ENV.get_obs(make_state(s, g, time=max(t - 30, 0)), short))
+        if t >= 30:
+            np.testing.assert_allclose(same[:, col], want, atol=1e-7)
+    without = np.asarray(ENV.get_obs(make_state(s, g, time=7), p.replace(observe_time_left=False)))
+    with_ = np.asarray(ENV.get_obs(make_state(s, g, time=7), p))
+    np.testing.assert_array_equal(np.delete(with_, col.start, axis=1), without)
+
+
+def test_timeout_penalty_lands_once_on_the_limit_step_on_the_robots_not_at_their_goal():
+    """The penalty is added on the step reaching ``episode_length`` only, to each active robot
+    outside ``goal_radius`` then; a robot on its goal, an inactive slot and every earlier step
+    keep Eq. (13)'s reward."""
+    g = np.array([[0.5, 0.5], [-0.5, 0.5], [0.5, -0.5]])
+    pos = np.array([[0.5, 0.5], [-0.5, -0.5], [-0.8, -0.8]])
+    p = EnvParams(episode_length=10, timeout_penalty=-3.0)
+    zero = jnp.zeros((3, 2))
+    for t, hit in ((8, False), (9, True)):
+        st = make_state(pos, g, time=t, active=[True, True, False])
+        _, _, r, _, trunc, info = J_STEP_ENV(KEY, st, zero, p)
+        _, _, r0, _, _, _ = J_STEP_ENV(KEY, st, zero, p.replace(timeout_penalty=0.0))
+        assert bool(trunc) == hit and list(np.asarray(info["reached"])) == [True, False, False]
+        np.testing.assert_allclose(np.asarray(r) - np.asarray(r0), [0, -3.0 * hit, 0], atol=1e-6)
+
+
 # ------------------------------------------------------------------ the six-value step
 def test_truncation_and_termination():
     p = EnvParams()
@@ -1361,6 +1409,8 @@ def test_wrong_action_shape():
         (dict(num_neighbors=-1), "num_neighbors", ">= 0"),
         (dict(index_slots=-1), "index_slots", ">= 0"),
         (dict(episode_length=0), "episode_length", ">= 1"),
+        (dict(time_left_horizon=0), "time_left_horizon", ">= 1"),
+        (dict(timeout_penalty=math.nan), "timeout_penalty", "finite"),
         (dict(obs_mode="absolute"), "obs_mode", "one of"),
         (dict(dt=0.0), "dt", "positive and finite"),
         (dict(dt=-0.1), "dt", "positive and finite"),

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from configs import LOCAL, MIXED, TINY, allclose, init_algo, make_batch
 
-from envs import EnvParams, MultiRobotEnv
+from envs import EnvParams, MultiRobotEnv, obs_layout
 from masac_jax.algos import ALGORITHMS, learner_config, make_algorithm
 from masac_jax.algos.masac import make_losses
 from masac_jax.buffer import buffer_add, buffer_init, buffer_sample
@@ -105,6 +105,8 @@ def test_config_roundtrip_and_validation():
     # a global critic cannot serve a team-size range
     with pytest.raises(ValueError, match="critic='per_robot'.*team-size range"):
         make_train(dataclasses.replace(MIXED, critic="per_robot"))
+    with pytest.raises(ValueError, match="time_limit_terminal=True needs env.observe_time_left"):
+        make_train(dataclasses.replace(TINY, time_limit_terminal=True))
     with pytest.raises(ValueError, match="action_range must be 1 for algorithm='maddpg'"):
         make_train(dataclasses.replace(TINY, algorithm="maddpg", action_range=1.25))
     # `--algo NAME` on the default preset (action_range 1.25) gives the other learners Eq. (10)
@@ -374,6 +376,28 @@ def test_trainer_stores_terminated_and_pre_reset_next_state():
             goal=jnp.asarray(d.goal[end][w]),
         )
         np.testing.assert_allclose(env.get_obs(st, cfg.env), d.next_obs[end][w], atol=1e-6)
+
+
+def test_time_limit_terminal_stores_the_truncations_as_terminals():
+    """With the steps left observed and ``time_limit_terminal``, the replay marks exactly the
+    time-limit steps terminal (every world's steps 5 and 10), so their targets do not bootstrap;
+    the next observation there reads 0 steps left."""
+    env = EnvParams(episode_length=5, observe_time_left=True, time_left_horizon=4)
+    cfg = dataclasses.replace(
+        TINY, env=env, warmup_env_steps=4 * 12, total_env_steps=4 * 12, time_limit_terminal=True
+    )
+    tr = make_train(cfg)
+    hp = cfg.default_hparams()
+    ts = jax.jit(tr.warmup)(jax.jit(tr.init)(jax.random.PRNGKey(0), hp), hp)
+    d = jax.tree.map(np.asarray, ts.buffer.data)
+    rows = int(ts.buffer.size)
+    steps = np.arange(rows) // 4 + 1  # rows are written 4 (worlds) at a time
+    np.testing.assert_array_equal(d.terminated[:rows], steps % 5 == 0)
+    col = obs_layout(env)["time_left"]
+    left = d.next_obs[:rows, :, col][..., 0]
+    t_after = (steps - 1) % 5 + 1  # the episode's time after the row's step
+    want = np.broadcast_to(np.minimum(5 - t_after, 4)[:, None] / 4, left.shape)
+    np.testing.assert_allclose(left, want, atol=1e-6)
 
 
 def test_vmap_over_seeds_and_alpha_init(tiny_run):

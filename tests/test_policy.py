@@ -45,6 +45,31 @@ def test_save_load_roundtrip_keeps_actions(kind, tmp_path):
             pol.act(obs, jax.random.PRNGKey(2))
 
 
+def test_a_policy_that_observes_the_steps_left_keeps_them_and_older_files_do_not(tmp_path):
+    """A policy trained with ``observe_time_left`` reads one more column, saves the switch and its
+    horizon, and refuses a world without them; a policy.json written before the fields existed
+    loads as not observing the time."""
+    env = dataclasses.replace(TINY.env, observe_time_left=True, time_left_horizon=30)
+    cfg = dataclasses.replace(TINY, env=env, time_limit_terminal=True)
+    algo = make_algorithm(cfg)
+    st = jax.jit(algo.init)(jax.random.PRNGKey(0), cfg.default_hparams())
+    timed = Policy.from_config(algo.actor_params(st), cfg, algo.actors.kind)
+    assert timed.obs_dim == _policy("gaussian").obs_dim + 1
+    timed.save(tmp_path)
+    back = Policy.load(tmp_path)
+    p = back.env_params(3, episode_length=50)
+    assert p.observe_time_left and p.time_left_horizon == 30 and p.episode_length == 50
+    with pytest.raises(ValueError, match="trained with observe_time_left=True"):
+        back.env_params(3, observe_time_left=False)
+    old = _policy("gaussian")
+    old.save(tmp_path / "old")
+    meta = json.loads((tmp_path / "old" / "policy.json").read_text())
+    assert meta["env_fields"].pop("observe_time_left") is False
+    del meta["env_fields"]["time_left_horizon"]
+    (tmp_path / "old" / "policy.json").write_text(json.dumps(meta))
+    assert not Policy.load(tmp_path / "old").env_params(3).observe_time_left
+
+
 def test_widened_action_range_saturates_at_a_finite_mean_and_survives_save_load(tmp_path):
     narrow, wide = _policy("gaussian"), _policy("gaussian", action_range=1.25)
     obs = 3.0 * jax.random.normal(jax.random.PRNGKey(1), (64, 4, wide.obs_dim))
