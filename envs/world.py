@@ -227,8 +227,14 @@ def validate_params(params: EnvParams) -> None:
         if not bool(np.all(ok(np.asarray(value)))):
             raise ValueError(f"EnvParams.{name} must be {want}, got {value!r}")
 
-    ints = ("num_robots", "min_team_size", "num_neighbors", "index_slots", "episode_length")
-    for name in ints + ("time_left_horizon",):
+    for name in (
+        "num_robots",
+        "min_team_size",
+        "num_neighbors",
+        "index_slots",
+        "episode_length",
+        "time_left_horizon",
+    ):
         if not _is_int(getattr(params, name)):
             raise TypeError(
                 f"EnvParams.{name} must be an int, got {type(getattr(params, name)).__name__}"

@@ -350,17 +350,22 @@ def test_train_shapes_finite_and_deterministic(tiny_run):
     assert not np.array_equal(s1.buffer.data.obs, s3.buffer.data.obs)
 
 
-def test_trainer_stores_terminated_and_pre_reset_next_state():
-    """Replay keeps ``terminated`` (never the time-limit truncation) and the last state of a
-    finished episode, not the auto-reset one."""
+def _warmed_up(env: EnvParams, **changes):
+    """``(config, state, replay rows as numpy, rows filled)`` after ``TINY``'s 4 worlds took 12
+    random warm-up steps in ``env``."""
     cfg = dataclasses.replace(
-        TINY, env=EnvParams(episode_length=5), warmup_env_steps=4 * 12, total_env_steps=4 * 12
+        TINY, env=env, warmup_env_steps=4 * 12, total_env_steps=4 * 12, **changes
     )
     tr = make_train(cfg)
     hp = cfg.default_hparams()
     ts = jax.jit(tr.warmup)(jax.jit(tr.init)(jax.random.PRNGKey(0), hp), hp)
-    d = jax.tree.map(np.asarray, ts.buffer.data)
-    rows = int(ts.buffer.size)
+    return cfg, ts, jax.tree.map(np.asarray, ts.buffer.data), int(ts.buffer.size)
+
+
+def test_trainer_stores_terminated_and_pre_reset_next_state():
+    """Replay keeps ``terminated`` (never the time-limit truncation) and the last state of a
+    finished episode, not the auto-reset one."""
+    cfg, ts, d, rows = _warmed_up(EnvParams(episode_length=5))
     assert rows == 48 and not d.terminated[:rows].any()  # 2 truncations per world, no terminal
     # rows are written 4 (worlds) at a time; step 5 ends each episode (row block 4)
     end = slice(16, 20)
@@ -383,14 +388,7 @@ def test_time_limit_terminal_stores_the_truncations_as_terminals():
     time-limit steps terminal (every world's steps 5 and 10), so their targets do not bootstrap;
     the next observation there reads 0 steps left."""
     env = EnvParams(episode_length=5, observe_time_left=True, time_left_horizon=4)
-    cfg = dataclasses.replace(
-        TINY, env=env, warmup_env_steps=4 * 12, total_env_steps=4 * 12, time_limit_terminal=True
-    )
-    tr = make_train(cfg)
-    hp = cfg.default_hparams()
-    ts = jax.jit(tr.warmup)(jax.jit(tr.init)(jax.random.PRNGKey(0), hp), hp)
-    d = jax.tree.map(np.asarray, ts.buffer.data)
-    rows = int(ts.buffer.size)
+    _, _, d, rows = _warmed_up(env, time_limit_terminal=True)
     steps = np.arange(rows) // 4 + 1  # rows are written 4 (worlds) at a time
     np.testing.assert_array_equal(d.terminated[:rows], steps % 5 == 0)
     col = obs_layout(env)["time_left"]

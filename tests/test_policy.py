@@ -15,11 +15,13 @@ from masac_jax.algos import make_algorithm
 from masac_jax.policy import DYNAMICS_FIELDS, OBS_FIELDS, Policy, load_pretrained
 
 
-def _policy(kind: str, action_range: float = 1.0) -> Policy:
+def _policy(kind: str, action_range: float = 1.0, **changes) -> Policy:
+    """A freshly initialized policy of ``TINY`` (with ``changes``) for the actor ``kind``."""
     cfg = dataclasses.replace(
         TINY,
         algorithm="masac" if kind == "gaussian" else "maddpg",
         action_range=action_range,
+        **changes,
     )
     algo = make_algorithm(cfg)
     st = jax.jit(algo.init)(jax.random.PRNGKey(0), cfg.default_hparams())
@@ -50,10 +52,7 @@ def test_a_policy_that_observes_the_steps_left_keeps_them_and_older_files_do_not
     horizon, and refuses a world without them; a policy.json written before the fields existed
     loads as not observing the time."""
     env = dataclasses.replace(TINY.env, observe_time_left=True, time_left_horizon=30)
-    cfg = dataclasses.replace(TINY, env=env, time_limit_terminal=True)
-    algo = make_algorithm(cfg)
-    st = jax.jit(algo.init)(jax.random.PRNGKey(0), cfg.default_hparams())
-    timed = Policy.from_config(algo.actor_params(st), cfg, algo.actors.kind)
+    timed = _policy("gaussian", env=env, time_limit_terminal=True)
     assert timed.obs_dim == _policy("gaussian").obs_dim + 1
     timed.save(tmp_path)
     back = Policy.load(tmp_path)
