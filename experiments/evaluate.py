@@ -58,6 +58,7 @@ from experiments._cli import (
     solver_options,
     split_names,
     validate_names,
+    write_json,
 )
 from experiments.cases import FIXED_SCENES, make_case
 from experiments.paper import LEARNED_BASELINES
@@ -74,6 +75,14 @@ DEFAULT_TEAM_SIZES = (3, 6, 12, 24)
 12, the same density for 24 (``masac_jax.evaluate.random_case``)."""
 QUICK = {"episodes": 8, "scene_steps": 60, "scene_episodes": 2, "large": 0, "large_episodes": 2}
 """``--quick``: the settings of a small fast run (the test suite's)."""
+
+
+def _write_results(out: Path, res: dict[str, Any]) -> None:
+    """``res`` as ``out/results.json`` and its tables as ``out/tables.md``."""
+    from experiments import report
+
+    (out / "tables.md").write_text(report.tables_markdown(res))
+    write_json(out / "results.json", res)
 
 
 def _masac_frontend(policy_dir: Path | None, runs: tuple[Path, ...]) -> tuple[Any, str]:
@@ -106,7 +115,7 @@ def _update_table5(
     """``--table5-only``: Table V measured again and written into ``out``'s results."""
     import jax
 
-    from experiments import evaluation, report
+    from experiments import evaluation
 
     t0 = time.perf_counter()
     res = json.loads((out / "results.json").read_text())
@@ -132,8 +141,7 @@ def _update_table5(
     s["table5_backend_options"] = dict(backend_options or {})
     s["table5_jax"] = jax.__version__
     s["table5_runtime_s"] = time.perf_counter() - t0
-    (out / "tables.md").write_text(report.tables_markdown(res))
-    (out / "results.json").write_text(json.dumps(res, indent=1) + "\n")
+    _write_results(out, res)
     say(f"wrote Table V into {out / 'results.json'} and tables.md")
     return res
 
@@ -212,7 +220,7 @@ def run(
     import jax
 
     from envs import EnvParams
-    from experiments import evaluation, figures, report
+    from experiments import evaluation, figures
     from masac_jax.baselines.orca import WORLD_TUNED, world_config
     from masac_jax.evaluate import EVAL_SEED
 
@@ -304,8 +312,7 @@ def run(
         figures.fig4(res, out / "fig4_learning_curves.png")
     res["settings"]["runtime_s"] = time.perf_counter() - t_start
     res = _jsonable(res)
-    (out / "tables.md").write_text(report.tables_markdown(res))
-    (out / "results.json").write_text(json.dumps(res, indent=1) + "\n")
+    _write_results(out, res)
     say(f"wrote {out / 'results.json'}, tables.md, {fig6_path.name}, fig7_generalization.png")
     return res
 
