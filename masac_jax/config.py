@@ -154,6 +154,13 @@ class TrainConfig:
     value of a colliding step is its reward alone, so a collision also forfeits the goal reward
     still to come; the robot drives on in the world (our addition; the paper bootstraps through
     collisions). With the ``team`` critic, any robot's collision ends the team's bootstrap."""
+    collision_value: float = 0.0
+    """With ``collision_terminal``, the value that stands in for a colliding robot's bootstrap,
+    in reward units (times ``reward_scale``; ``algos.common.collision_tail``): its TD target is
+    ``r + gamma * collision_value``. 0: the collision step's reward alone. A negative value such
+    as ``-goal_reward / (1 - gamma)`` keeps a collision's forfeit at the infinite-horizon goal
+    value when ``time_limit_terminal`` would otherwise bound it by the steps left. Our
+    addition; needs ``collision_terminal``."""
     time_limit_terminal: bool = False
     """The time limit ends the TD target's bootstrap, as a true terminal does (the replay stores
     ``terminated | truncated``). Only with ``env.observe_time_left``, where the steps left are
@@ -296,6 +303,11 @@ class TrainConfig:
                 "TrainConfig.time_limit_terminal=True needs env.observe_time_left=True: without "
                 "the steps left in the observation the time limit is not part of the state"
             )
+        if self.collision_value != 0.0 and not self.collision_terminal:
+            raise ValueError(
+                f"TrainConfig.collision_value={self.collision_value!r} needs "
+                "collision_terminal=True: only a colliding robot that stops bootstrapping takes it"
+            )
         lo, hi = self.env.team_range
         if self.critic not in LOCAL_CRITICS and lo != hi:
             raise ValueError(
@@ -337,6 +349,7 @@ class TrainConfig:
             "lr_final_fraction": (0 < self.lr_final_fraction <= 1, "in (0, 1]"),
             "gamma": (0 <= self.gamma < 1, "in [0, 1)"),
             "reward_scale": (self.reward_scale > 0, "> 0"),
+            "collision_value": (True, "finite"),
             "grad_clip": (self.grad_clip >= 0, ">= 0"),
             "explore_noise": (self.explore_noise >= 0, ">= 0"),
             "explore_noise_final": (self.explore_noise_final >= 0, ">= 0"),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -107,6 +108,10 @@ def test_config_roundtrip_and_validation():
         make_train(dataclasses.replace(MIXED, critic="per_robot"))
     with pytest.raises(ValueError, match="time_limit_terminal=True needs env.observe_time_left"):
         make_train(dataclasses.replace(TINY, time_limit_terminal=True))
+    with pytest.raises(ValueError, match="collision_value=-100.0 needs collision_terminal=True"):
+        make_train(dataclasses.replace(TINY, collision_value=-100.0))
+    with pytest.raises(ValueError, match="collision_value must be finite"):
+        make_train(dataclasses.replace(TINY, collision_terminal=True, collision_value=-math.inf))
     with pytest.raises(ValueError, match="action_range must be 1 for algorithm='maddpg'"):
         make_train(dataclasses.replace(TINY, algorithm="maddpg", action_range=1.25))
     # `--algo NAME` on the default preset (action_range 1.25) gives the other learners Eq. (10)
@@ -161,9 +166,9 @@ def test_critic_target_bootstraps_truncation_not_termination(critic):
     assert _uses_next_value(critic, ended(False))
 
 
-def test_bootstrap_mask_stops_only_colliding_active_robots_when_switched_on():
-    from masac_jax.algos.common import bootstrap_mask
-
+def _two_worlds_one_collision():
+    """``(batch, hp)``: 2 worlds of 5 slots; in world 1 active robots 0 and 1 collide and
+    inactive slot 3 lies on robot 2; world 0 has every pair apart."""
     hp = MIXED.default_hparams()
     batch = make_batch(jax.random.PRNGKey(1), MIXED, b=2)
     n = batch.active.shape[1]
@@ -176,12 +181,59 @@ def test_bootstrap_mask_stops_only_colliding_active_robots_when_switched_on():
     b = batch.replace(
         next_pos=jnp.stack([far, near]), active=active, terminated=jnp.array([False, False])
     )
+    return b, hp
+
+
+def test_bootstrap_mask_stops_only_colliding_active_robots_when_switched_on():
+    from masac_jax.algos.common import bootstrap_mask
+
+    b, hp = _two_worlds_one_collision()
+    n = b.active.shape[1]
     want = np.ones((2, n), np.float32)
     want[1, :2] = 0.0  # only the active colliding pair stops; robot 2 is hit by no active robot
     np.testing.assert_array_equal(bootstrap_mask(b, hp, True), want)
     np.testing.assert_array_equal(bootstrap_mask(b, hp, False), np.ones((2, n)))
     term = b.replace(terminated=jnp.array([True, False]))
     np.testing.assert_array_equal(bootstrap_mask(term, hp, False)[0], np.zeros(n))
+
+
+def test_collision_tail_is_the_scaled_value_on_colliding_active_robots_only():
+    from masac_jax.algos.common import collision_tail
+
+    b, hp = _two_worlds_one_collision()
+    hp = hp.replace(reward_scale=jnp.float32(2.0))
+    want = np.zeros(b.active.shape, np.float32)
+    want[1, :2] = -100.0 * 2.0
+    np.testing.assert_array_equal(collision_tail(b, hp, True, -100.0), want)
+    np.testing.assert_array_equal(collision_tail(b, hp, False, -100.0), np.zeros_like(want))
+    np.testing.assert_array_equal(collision_tail(b, hp, True, 0.0), np.zeros_like(want))
+
+
+@pytest.mark.parametrize("critic", ("knn", "team"))
+def test_collision_value_enters_the_target_as_gamma_times_the_value(critic):
+    """With every robot colliding, a collision value v gives the loss that value 0 gives on
+    rewards raised by gamma * v: the target is ``r + gamma * v``, for the per-robot and the team
+    critic alike."""
+    cfg = dataclasses.replace(TINY, critic=critic)
+    algo, st = init_algo(cfg)
+    hp = cfg.default_hparams()
+    batch = make_batch(jax.random.PRNGKey(1))
+    piled = batch.replace(
+        next_pos=jnp.zeros_like(batch.next_pos),
+        active=jnp.ones_like(batch.active),
+        terminated=jnp.zeros_like(batch.terminated),
+    )
+
+    def loss(value, b):
+        critic_loss, _, _ = make_losses(algo.actors, _critics(cfg), -2.0, True, value)
+        return critic_loss(
+            st.critic_params, st.target_critic_params, st.actor_params, st.log_alpha, b,
+            jax.random.PRNGKey(2), hp,
+        )[0]  # fmt: skip
+
+    shifted = piled.replace(reward=piled.reward + hp.gamma * -100.0)
+    np.testing.assert_allclose(loss(-100.0, piled), loss(0.0, shifted), rtol=1e-5)
+    assert not np.isclose(loss(-100.0, piled), loss(0.0, piled))
 
 
 @pytest.mark.parametrize("critic", ("knn", "team"))

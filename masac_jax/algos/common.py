@@ -19,6 +19,8 @@ __all__ = [
     "Algorithm",
     "adam",
     "bootstrap_mask",
+    "collided",
+    "collision_tail",
     "make_actors",
     "make_critics",
     "masked_mean",
@@ -47,19 +49,38 @@ class Algorithm(NamedTuple):
     actors: Actors
 
 
+def collided(batch: Transition, hp: HParams) -> jax.Array:
+    """``[B, N]`` True where active robot i ends the step with its centre closer than
+    ``safe_distance`` to another active robot (the world's own collision test,
+    ``envs.world.pairwise_distance``)."""
+    dist = jax.vmap(pairwise_distance)(batch.next_pos, batch.active)  # [B, N, N]
+    return jnp.any(dist < hp.env.safe_distance, -1) & batch.active
+
+
 def bootstrap_mask(batch: Transition, hp: HParams, collision_terminal: bool) -> jax.Array:
     """``[B, N]`` 1 where robot i's TD target bootstraps from the next state, 0 where it does not.
 
     A true terminal (``batch.terminated``) never bootstraps; a time-limit truncation does. With
-    ``collision_terminal`` a robot whose centre ends the step closer than ``safe_distance`` to
-    another active robot (the world's own collision test, ``envs.world.pairwise_distance``) does
-    not bootstrap either: its target is the collision step's reward alone. The robot drives on in
-    the world; only its value stops at the collision."""
+    ``collision_terminal`` a robot that ``collided`` does not bootstrap either: its target is the
+    collision step's reward (plus ``collision_tail``). The robot drives on in the world; only its
+    value stops at the collision."""
     keep = jnp.broadcast_to(~batch.terminated[:, None], batch.active.shape)
     if collision_terminal:
-        dist = jax.vmap(pairwise_distance)(batch.next_pos, batch.active)  # [B, N, N]
-        keep = keep & ~jnp.any(dist < hp.env.safe_distance, -1)
+        keep = keep & ~collided(batch, hp)
     return keep.astype(jnp.float32)
+
+
+def collision_tail(
+    batch: Transition, hp: HParams, collision_terminal: bool, collision_value: float
+) -> jax.Array:
+    """``[B, N]`` the value that stands in for the bootstrap of a robot that ``collided``:
+    ``collision_value * reward_scale`` there, 0 elsewhere (and everywhere unless
+    ``collision_terminal`` and ``collision_value != 0``). A TD target is then
+    ``r + gamma * (keep * V(s') + tail)``: a collision forfeits a fixed value, whatever the
+    steps left in the episode (``TrainConfig.collision_value``)."""
+    if not collision_terminal or collision_value == 0.0:
+        return jnp.zeros(batch.active.shape, jnp.float32)
+    return jnp.where(collided(batch, hp), collision_value * hp.reward_scale, 0.0)
 
 
 def make_actors(config: TrainConfig, kind: str) -> Actors:

@@ -23,6 +23,7 @@ from masac_jax.algos.common import (
     Algorithm,
     adam,
     bootstrap_mask,
+    collision_tail,
     init_networks,
     lr_factor,
     make_actors,
@@ -100,7 +101,8 @@ def _make(config: TrainConfig, name: str, twin: bool) -> Algorithm:
         next_a = target_actions(state, batch.next_obs, key)
         q_next = critics.q(state.target_critic_params, batch.next_critic_input(), next_a)
         keep = bootstrap_mask(batch, hp, config.collision_terminal)
-        target = batch.reward * hp.reward_scale + hp.gamma * keep * q_next.min(axis=0)
+        tail = collision_tail(batch, hp, config.collision_terminal, config.collision_value)
+        target = batch.reward * hp.reward_scale + hp.gamma * (keep * q_next.min(axis=0) + tail)
         target = jax.lax.stop_gradient(target)  # [B, N]
         q = critics.q(critic_params, batch.critic_input(), batch.action)  # [H, B, N]
         loss = sum(masked_mean((q[h] - target) ** 2, batch.active) for h in range(q.shape[0]))

@@ -26,6 +26,7 @@ from masac_jax.algos.common import (
     Algorithm,
     adam,
     bootstrap_mask,
+    collision_tail,
     init_networks,
     lr_factor,
     make_actors,
@@ -62,15 +63,19 @@ def _sample_score(actors, params, obs, key):
     return jnp.tanh(u), logp
 
 
-def make_maac_losses(actors, critics, samples: int, collision_terminal: bool = False):
+def make_maac_losses(
+    actors, critics, samples: int, collision_terminal: bool = False, collision_value: float = 0.0
+):
     """``(critic_loss, actor_loss, baseline)`` of MAAC."""
 
     def critic_loss(critic_params, state: MAACState, batch: Transition, key, hp: HParams):
         next_a, next_logp = actors.sample(state.target_actor_params, batch.next_obs, key)
         q_next = critics.q(state.target_critic_params, batch.next_critic_input(), next_a)[0]
         keep = bootstrap_mask(batch, hp, collision_terminal)
+        tail = collision_tail(batch, hp, collision_terminal, collision_value)
         soft = q_next - hp.alpha_init * next_logp
-        target = jax.lax.stop_gradient(batch.reward * hp.reward_scale + hp.gamma * keep * soft)
+        target = batch.reward * hp.reward_scale + hp.gamma * (keep * soft + tail)
+        target = jax.lax.stop_gradient(target)
         q = critics.q(critic_params, batch.critic_input(), batch.action)[0]
         loss = masked_mean((q - target) ** 2, batch.active)
         return loss, {"critic_loss": loss, "q_mean": masked_mean(q, batch.active)}
@@ -103,7 +108,11 @@ def make_maac(config: TrainConfig) -> Algorithm:
     actors = make_actors(config, "gaussian")
     critics = make_critics(config, heads=1)
     critic_loss, actor_loss, _ = make_maac_losses(
-        actors, critics, config.maac_action_samples, config.collision_terminal
+        actors,
+        critics,
+        config.maac_action_samples,
+        config.collision_terminal,
+        config.collision_value,
     )
     tx_critic = adam(10.0 * config.num_robots)
     tx_actor = adam(config.maac_policy_grad_clip)

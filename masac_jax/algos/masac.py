@@ -25,6 +25,7 @@ from masac_jax.algos.common import (
     Algorithm,
     adam,
     bootstrap_mask,
+    collision_tail,
     init_networks,
     lr_factor,
     make_actors,
@@ -55,7 +56,11 @@ class MASACState:
 
 
 def make_losses(
-    actors: Actors, critics: Critics, target_entropy: float, collision_terminal: bool = False
+    actors: Actors,
+    critics: Critics,
+    target_entropy: float,
+    collision_terminal: bool = False,
+    collision_value: float = 0.0,
 ):
     """Returns ``(critic_loss, actor_loss, alpha_loss)``, each ``(...) -> (loss, aux)``."""
     team = critics.kind == "team"
@@ -68,15 +73,17 @@ def make_losses(
         q_next = critics.q(target_params, batch.next_critic_input(), next_a).min(axis=0)
         reward = batch.reward * hp.reward_scale  # [B, N]
         keep = bootstrap_mask(batch, hp, collision_terminal)  # [B, N]
+        tail = collision_tail(batch, hp, collision_terminal, collision_value)  # [B, N]
         if team:  # one value of the summed reward and the summed entropy bonus
             ent = jnp.sum(jnp.where(m, alpha * next_logp, 0.0), -1, keepdims=True)
             soft_v = q_next[:, :1] - ent
             reward = jnp.sum(jnp.where(m, reward, 0.0), -1, keepdims=True)
-            target = reward + hp.gamma * keep.min(-1, keepdims=True) * soft_v  # [B, 1]
+            tail = jnp.sum(tail, -1, keepdims=True)
+            target = reward + hp.gamma * (keep.min(-1, keepdims=True) * soft_v + tail)  # [B, 1]
             q = critics.q(critic_params, batch.critic_input(), batch.action)[..., :1]
             mask = jnp.ones_like(target, bool)
         else:
-            target = reward + hp.gamma * keep * (q_next - alpha * next_logp)  # [B, N]
+            target = reward + hp.gamma * (keep * (q_next - alpha * next_logp) + tail)  # [B, N]
             q = critics.q(critic_params, batch.critic_input(), batch.action)  # [2, B, N]
             mask = m
         target = jax.lax.stop_gradient(target)
@@ -106,7 +113,11 @@ def make_masac(config: TrainConfig) -> Algorithm:
     actors = make_actors(config, "gaussian")
     critics = make_critics(config, heads=2)
     critic_loss, actor_loss, alpha_loss = make_losses(
-        actors, critics, config.entropy_target, config.collision_terminal
+        actors,
+        critics,
+        config.entropy_target,
+        config.collision_terminal,
+        config.collision_value,
     )
     tx = adam(config.grad_clip)
     tx_alpha = optax.scale_by_adam()
