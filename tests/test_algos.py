@@ -61,6 +61,31 @@ def test_deterministic_policy_gradient_follows_the_critic(name):
     assert float(m["actor_loss"]) == pytest.approx(-q_of(st.actor_params, new.critic_params), 1e-4)
 
 
+@pytest.mark.parametrize("name", ["masac", *BASELINES])
+def test_collision_value_shifts_every_learners_target_by_gamma_times_the_value(name):
+    """With every robot colliding, one update under ``collision_value = v`` equals the update
+    under 0 on rewards raised by ``gamma * v``: each learner's target is ``r + gamma * v``."""
+    extra = BASELINES.get(name, {})
+
+    def update(value, batch):
+        cfg = dataclasses.replace(TINY, **extra, collision_terminal=True, collision_value=value)
+        algo = make_algorithm(cfg)
+        hp = cfg.default_hparams()
+        st = jax.jit(algo.init)(jax.random.PRNGKey(0), hp)
+        return jax.jit(algo.update)(st, batch, jax.random.PRNGKey(2), hp)[0]
+
+    batch = make_batch(jax.random.PRNGKey(1))
+    piled = batch.replace(
+        next_pos=jnp.zeros_like(batch.next_pos),
+        active=jnp.ones_like(batch.active),
+        terminated=jnp.zeros_like(batch.terminated),
+    )
+    gamma = TINY.gamma
+    want = update(0.0, piled.replace(reward=piled.reward + gamma * -100.0))
+    assert allclose(update(-100.0, piled), want, atol=1e-5)
+    assert not allclose(update(0.0, piled), want, atol=1e-4)
+
+
 @pytest.mark.parametrize("name", ["maddpg", "matd3"])
 def test_target_actor_is_polyak_averaged(name):
     cfg = _cfg(name, tau=0.5, policy_delay=1)
