@@ -48,6 +48,9 @@ class HParams:
     """Discount factor of Eq. (6)."""
     reward_scale: float | jnp.ndarray
     """Rewards are multiplied by this before the TD target (the paper's "reward scaling")."""
+    collision_value: jnp.ndarray
+    """The value in place of a colliding robot's bootstrap (``TrainConfig.collision_value``);
+    the trainer ramps it in over ``TrainConfig.collision_value_env_steps``."""
     env: EnvParams
     """The world the learner trains in; its non-static fields (reward weights, radii, ...) may be
     traced too, e.g. to sweep the collision penalty in one program. Evaluation always uses
@@ -155,12 +158,16 @@ class TrainConfig:
     still to come; the robot drives on in the world (our addition; the paper bootstraps through
     collisions). With the ``team`` critic, any robot's collision ends the team's bootstrap."""
     collision_value: float = 0.0
-    """With ``collision_terminal``, the value that stands in for a colliding robot's bootstrap,
-    in reward units (times ``reward_scale``; ``algos.common.collision_tail``): its TD target is
-    ``r + gamma * collision_value``. 0: the collision step's reward alone. A negative value such
-    as ``-goal_reward / (1 - gamma)`` keeps a collision's forfeit at the infinite-horizon goal
-    value when ``time_limit_terminal`` would otherwise bound it by the steps left. Our
-    addition; needs ``collision_terminal``."""
+    """Default of ``HParams.collision_value``: with ``collision_terminal``, the value that stands
+    in for a colliding robot's bootstrap, in reward units (times ``reward_scale``;
+    ``algos.common.collision_tail``): its TD target is ``r + gamma * collision_value``. 0: the
+    collision step's reward alone. A negative value such as ``-goal_reward / (1 - gamma)`` keeps
+    a collision's forfeit at the infinite-horizon goal value when ``time_limit_terminal`` would
+    otherwise bound it by the steps left. Our addition; needs ``collision_terminal``."""
+    collision_value_env_steps: int = 0
+    """Over the first this many world-steps the collision value moves linearly from 0 to
+    ``HParams.collision_value`` (0: the full value from the start), so that robots first learn
+    to reach their goals."""
     time_limit_terminal: bool = False
     """The time limit ends the TD target's bootstrap, as a true terminal does (the replay stores
     ``terminated | truncated``). Only with ``env.observe_time_left``, where the steps left are
@@ -239,6 +246,7 @@ class TrainConfig:
             lr_alpha=jnp.float32(self.lr_alpha),
             gamma=jnp.float32(self.gamma),
             reward_scale=jnp.float32(self.reward_scale),
+            collision_value=jnp.float32(self.collision_value),
             env=self.env,
         )
 
@@ -261,6 +269,11 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"TrainConfig.{name} must be an int >= 1, got {value!r}")
+        steps = self.collision_value_env_steps
+        if not isinstance(steps, int) or isinstance(steps, bool) or steps < 0:
+            raise ValueError(
+                f"TrainConfig.collision_value_env_steps must be an int >= 0, got {steps!r}"
+            )
         if not isinstance(self.curriculum_env_steps, int) or self.curriculum_env_steps < 0:
             raise ValueError(
                 "TrainConfig.curriculum_env_steps must be an int >= 0, "

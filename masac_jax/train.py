@@ -51,6 +51,9 @@ class Trainer(NamedTuple):
     evaluate: Callable[[TrainState], dict[str, jax.Array]]
     world: Callable[[HParams, jax.Array], EnvParams]
     """The training world after a number of world-steps (the penalty curriculum applied)."""
+    learner: Callable[[HParams, jax.Array], HParams]
+    """The learner's hyper-parameters after a number of world-steps (the collision value ramped
+    in)."""
 
 
 def make_train(
@@ -106,6 +109,13 @@ def make_train(
             margin_penalty=mix(e.margin_penalty, config.final_margin_penalty),
             margin_slope=mix(e.margin_slope, config.final_margin_slope),
         )
+
+    def learner(hp: HParams, env_steps: jax.Array) -> HParams:
+        """The learner's hyper-parameters at ``env_steps``: the collision value ramped in."""
+        if not config.collision_value_env_steps:
+            return hp
+        frac = jnp.clip(env_steps / config.collision_value_env_steps, 0.0, 1.0)
+        return hp.replace(collision_value=frac * hp.collision_value)
 
     def env_step(ts: TrainState, hp: HParams, learn: bool):
         pe = world(hp, ts.env_steps)
@@ -167,6 +177,7 @@ def make_train(
             return (algo_state, key), m
 
         key, k_up = jax.random.split(ts.key)
+        hp = learner(hp, ts.env_steps)
         (algo_state, _), m = jax.lax.scan(
             one_update, (ts.algo, k_up), None, length=config.updates_per_iter
         )
@@ -219,4 +230,4 @@ def make_train(
         out["score"] = out["success"] - out["collision_episode"]
         return out
 
-    return Trainer(config, algo, init, warmup, chunk, train, evaluate_state, world)
+    return Trainer(config, algo, init, warmup, chunk, train, evaluate_state, world, learner)

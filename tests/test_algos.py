@@ -67,12 +67,14 @@ def test_collision_value_shifts_every_learners_target_by_gamma_times_the_value(n
     under 0 on rewards raised by ``gamma * v``: each learner's target is ``r + gamma * v``."""
     extra = BASELINES.get(name, {})
 
+    cfg = dataclasses.replace(TINY, **extra, collision_terminal=True)
+    algo = make_algorithm(cfg)
+    hp = cfg.default_hparams()
+    st = jax.jit(algo.init)(jax.random.PRNGKey(0), hp)
+    step = jax.jit(algo.update)
+
     def update(value, batch):
-        cfg = dataclasses.replace(TINY, **extra, collision_terminal=True, collision_value=value)
-        algo = make_algorithm(cfg)
-        hp = cfg.default_hparams()
-        st = jax.jit(algo.init)(jax.random.PRNGKey(0), hp)
-        return jax.jit(algo.update)(st, batch, jax.random.PRNGKey(2), hp)[0]
+        return step(st, batch, jax.random.PRNGKey(2), hp.replace(collision_value=value))[0]
 
     batch = make_batch(jax.random.PRNGKey(1))
     piled = batch.replace(
@@ -81,9 +83,9 @@ def test_collision_value_shifts_every_learners_target_by_gamma_times_the_value(n
         terminated=jnp.zeros_like(batch.terminated),
     )
     gamma = TINY.gamma
-    want = update(0.0, piled.replace(reward=piled.reward + gamma * -100.0))
-    assert allclose(update(-100.0, piled), want, atol=1e-5)
-    assert not allclose(update(0.0, piled), want, atol=1e-4)
+    want = update(jnp.float32(0.0), piled.replace(reward=piled.reward + gamma * -100.0))
+    assert allclose(update(jnp.float32(-100.0), piled), want, atol=1e-5)
+    assert not allclose(update(jnp.float32(0.0), piled), want, atol=1e-4)
 
 
 @pytest.mark.parametrize("name", ["maddpg", "matd3"])

@@ -110,6 +110,8 @@ def test_config_roundtrip_and_validation():
         make_train(dataclasses.replace(TINY, time_limit_terminal=True))
     with pytest.raises(ValueError, match="collision_value=-100.0 needs collision_terminal=True"):
         make_train(dataclasses.replace(TINY, collision_value=-100.0))
+    with pytest.raises(ValueError, match="collision_value_env_steps must be an int >= 0"):
+        make_train(dataclasses.replace(TINY, collision_value_env_steps=-1))
     with pytest.raises(ValueError, match="collision_value must be finite"):
         make_train(dataclasses.replace(TINY, collision_terminal=True, collision_value=-math.inf))
     with pytest.raises(ValueError, match="action_range must be 1 for algorithm='maddpg'"):
@@ -201,12 +203,13 @@ def test_collision_tail_is_the_scaled_value_on_colliding_active_robots_only():
     from masac_jax.algos.common import collision_tail
 
     b, hp = _two_worlds_one_collision()
-    hp = hp.replace(reward_scale=jnp.float32(2.0))
+    hp = hp.replace(reward_scale=jnp.float32(2.0), collision_value=jnp.float32(-100.0))
     want = np.zeros(b.active.shape, np.float32)
     want[1, :2] = -100.0 * 2.0
-    np.testing.assert_array_equal(collision_tail(b, hp, True, -100.0), want)
-    np.testing.assert_array_equal(collision_tail(b, hp, False, -100.0), np.zeros_like(want))
-    np.testing.assert_array_equal(collision_tail(b, hp, True, 0.0), np.zeros_like(want))
+    np.testing.assert_array_equal(collision_tail(b, hp, True), want)
+    np.testing.assert_array_equal(collision_tail(b, hp, False), np.zeros_like(want))
+    zero = hp.replace(collision_value=jnp.float32(0.0))
+    np.testing.assert_array_equal(collision_tail(b, zero, True), np.zeros_like(want))
 
 
 @pytest.mark.parametrize("critic", ("knn", "team"))
@@ -224,11 +227,12 @@ def test_collision_value_enters_the_target_as_gamma_times_the_value(critic):
         terminated=jnp.zeros_like(batch.terminated),
     )
 
+    critic_loss, _, _ = make_losses(algo.actors, _critics(cfg), -2.0, True)
+
     def loss(value, b):
-        critic_loss, _, _ = make_losses(algo.actors, _critics(cfg), -2.0, True, value)
         return critic_loss(
             st.critic_params, st.target_critic_params, st.actor_params, st.log_alpha, b,
-            jax.random.PRNGKey(2), hp,
+            jax.random.PRNGKey(2), hp.replace(collision_value=jnp.float32(value)),
         )[0]  # fmt: skip
 
     shifted = piled.replace(reward=piled.reward + hp.gamma * -100.0)
@@ -530,3 +534,17 @@ def test_penalty_curriculum_moves_the_weights_linearly_then_holds():
     np.testing.assert_allclose(weights(tr.world(hp, jnp.int32(50))), mid, rtol=1e-6)
     np.testing.assert_allclose(weights(tr.world(hp, jnp.int32(10**6))), (-5.0, -0.6, 3.0))
     assert make_train(TINY).world(hp, jnp.int32(50)) is hp.env  # no curriculum: the world as is
+
+
+def test_collision_value_ramps_in_linearly_then_holds():
+    cfg = dataclasses.replace(
+        TINY, collision_terminal=True, collision_value=-100.0, collision_value_env_steps=200
+    )
+    tr = make_train(cfg)
+    hp = cfg.default_hparams()
+    value = lambda steps: float(tr.learner(hp, jnp.int32(steps)).collision_value)
+    assert (value(0), value(50), value(200), value(10**6)) == (0.0, -25.0, -100.0, -100.0)
+    assert (
+        make_train(dataclasses.replace(cfg, collision_value_env_steps=0)).learner(hp, jnp.int32(0))
+        is hp
+    )  # no ramp: the full value from the start

@@ -70,17 +70,14 @@ def bootstrap_mask(batch: Transition, hp: HParams, collision_terminal: bool) -> 
     return keep.astype(jnp.float32)
 
 
-def collision_tail(
-    batch: Transition, hp: HParams, collision_terminal: bool, collision_value: float
-) -> jax.Array:
+def collision_tail(batch: Transition, hp: HParams, collision_terminal: bool) -> jax.Array:
     """``[B, N]`` the value that stands in for the bootstrap of a robot that ``collided``:
-    ``collision_value * reward_scale`` there, 0 elsewhere (and everywhere unless
-    ``collision_terminal`` and ``collision_value != 0``). A TD target is then
-    ``r + gamma * (keep * V(s') + tail)``: a collision forfeits a fixed value, whatever the
-    steps left in the episode (``TrainConfig.collision_value``)."""
-    if not collision_terminal or collision_value == 0.0:
+    ``hp.collision_value * reward_scale`` there, 0 elsewhere (everywhere without
+    ``collision_terminal``). A TD target is then ``r + gamma * (keep * V(s') + tail)``: a
+    collision forfeits a fixed value, whatever the steps left in the episode."""
+    if not collision_terminal:
         return jnp.zeros(batch.active.shape, jnp.float32)
-    return jnp.where(collided(batch, hp), collision_value * hp.reward_scale, 0.0)
+    return jnp.where(collided(batch, hp), hp.collision_value * hp.reward_scale, 0.0)
 
 
 def make_actors(config: TrainConfig, kind: str) -> Actors:

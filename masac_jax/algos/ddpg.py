@@ -101,7 +101,7 @@ def _make(config: TrainConfig, name: str, twin: bool) -> Algorithm:
         next_a = target_actions(state, batch.next_obs, key)
         q_next = critics.q(state.target_critic_params, batch.next_critic_input(), next_a)
         keep = bootstrap_mask(batch, hp, config.collision_terminal)
-        tail = collision_tail(batch, hp, config.collision_terminal, config.collision_value)
+        tail = collision_tail(batch, hp, config.collision_terminal)
         target = batch.reward * hp.reward_scale + hp.gamma * (keep * q_next.min(axis=0) + tail)
         target = jax.lax.stop_gradient(target)  # [B, N]
         q = critics.q(critic_params, batch.critic_input(), batch.action)  # [H, B, N]

@@ -63,16 +63,14 @@ def _sample_score(actors, params, obs, key):
     return jnp.tanh(u), logp
 
 
-def make_maac_losses(
-    actors, critics, samples: int, collision_terminal: bool = False, collision_value: float = 0.0
-):
+def make_maac_losses(actors, critics, samples: int, collision_terminal: bool = False):
     """``(critic_loss, actor_loss, baseline)`` of MAAC."""
 
     def critic_loss(critic_params, state: MAACState, batch: Transition, key, hp: HParams):
         next_a, next_logp = actors.sample(state.target_actor_params, batch.next_obs, key)
         q_next = critics.q(state.target_critic_params, batch.next_critic_input(), next_a)[0]
         keep = bootstrap_mask(batch, hp, collision_terminal)
-        tail = collision_tail(batch, hp, collision_terminal, collision_value)
+        tail = collision_tail(batch, hp, collision_terminal)
         soft = q_next - hp.alpha_init * next_logp
         target = batch.reward * hp.reward_scale + hp.gamma * (keep * soft + tail)
         target = jax.lax.stop_gradient(target)
@@ -112,7 +110,6 @@ def make_maac(config: TrainConfig) -> Algorithm:
         critics,
         config.maac_action_samples,
         config.collision_terminal,
-        config.collision_value,
     )
     tx_critic = adam(10.0 * config.num_robots)
     tx_actor = adam(config.maac_policy_grad_clip)

@@ -60,7 +60,6 @@ def make_losses(
     critics: Critics,
     target_entropy: float,
     collision_terminal: bool = False,
-    collision_value: float = 0.0,
 ):
     """Returns ``(critic_loss, actor_loss, alpha_loss)``, each ``(...) -> (loss, aux)``."""
     team = critics.kind == "team"
@@ -73,7 +72,7 @@ def make_losses(
         q_next = critics.q(target_params, batch.next_critic_input(), next_a).min(axis=0)
         reward = batch.reward * hp.reward_scale  # [B, N]
         keep = bootstrap_mask(batch, hp, collision_terminal)  # [B, N]
-        tail = collision_tail(batch, hp, collision_terminal, collision_value)  # [B, N]
+        tail = collision_tail(batch, hp, collision_terminal)  # [B, N]
         if team:  # one value of the summed reward and the summed entropy bonus
             ent = jnp.sum(jnp.where(m, alpha * next_logp, 0.0), -1, keepdims=True)
             soft_v = q_next[:, :1] - ent
@@ -117,7 +116,6 @@ def make_masac(config: TrainConfig) -> Algorithm:
         critics,
         config.entropy_target,
         config.collision_terminal,
-        config.collision_value,
     )
     tx = adam(config.grad_clip)
     tx_alpha = optax.scale_by_adam()
