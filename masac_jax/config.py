@@ -51,6 +51,9 @@ class HParams:
     collision_value: jnp.ndarray
     """The value in place of a colliding robot's bootstrap (``TrainConfig.collision_value``);
     the trainer ramps it in over ``TrainConfig.collision_value_env_steps``."""
+    collision_forfeit: jnp.ndarray
+    """Share of the next state's value a colliding robot's target loses on top of its bootstrap
+    (``TrainConfig.collision_forfeit``)."""
     env: EnvParams
     """The world the learner trains in; its non-static fields (reward weights, radii, ...) may be
     traced too, e.g. to sweep the collision penalty in one program. Evaluation always uses
@@ -160,10 +163,17 @@ class TrainConfig:
     collision_value: float = 0.0
     """Default of ``HParams.collision_value``: with ``collision_terminal``, the value that stands
     in for a colliding robot's bootstrap, in reward units (times ``reward_scale``;
-    ``algos.common.collision_tail``): its TD target is ``r + gamma * collision_value``. 0: the
+    ``algos.common.bootstrapped_value``): its TD target is ``r + gamma * collision_value``. 0: the
     collision step's reward alone. A negative value such as ``-goal_reward / (1 - gamma)`` keeps
     a collision's forfeit at the infinite-horizon goal value when ``time_limit_terminal`` would
     otherwise bound it by the steps left. Our addition; needs ``collision_terminal``."""
+    collision_forfeit: float = 0.0
+    """Default of ``HParams.collision_forfeit``: with ``collision_terminal``, a colliding robot's
+    TD target is ``r - gamma * collision_forfeit * max(V(s'), 0)`` (plus the fixed
+    ``collision_value``; ``algos.common.bootstrapped_value``), so a collision forfeits ``1 +
+    collision_forfeit`` times the next state's value rather than once. The forfeit grows with
+    the robots' competence, as ending the bootstrap's does, where a fixed value or a heavier
+    penalty weighs from the first step. ``>= 0``; our addition; needs ``collision_terminal``."""
     collision_value_env_steps: int = 0
     """Over the first this many world-steps the collision value moves linearly from 0 to
     ``HParams.collision_value`` (0: the full value from the start), so that robots first learn
@@ -247,6 +257,7 @@ class TrainConfig:
             gamma=jnp.float32(self.gamma),
             reward_scale=jnp.float32(self.reward_scale),
             collision_value=jnp.float32(self.collision_value),
+            collision_forfeit=jnp.float32(self.collision_forfeit),
             env=self.env,
         )
 
@@ -316,11 +327,12 @@ class TrainConfig:
                 "TrainConfig.time_limit_terminal=True needs env.observe_time_left=True: without "
                 "the steps left in the observation the time limit is not part of the state"
             )
-        if self.collision_value != 0.0 and not self.collision_terminal:
-            raise ValueError(
-                f"TrainConfig.collision_value={self.collision_value!r} needs "
-                "collision_terminal=True: only a colliding robot that stops bootstrapping takes it"
-            )
+        for name in ("collision_value", "collision_forfeit"):
+            if getattr(self, name) != 0.0 and not self.collision_terminal:
+                raise ValueError(
+                    f"TrainConfig.{name}={getattr(self, name)!r} needs collision_terminal=True: "
+                    "only a colliding robot that stops bootstrapping takes it"
+                )
         lo, hi = self.env.team_range
         if self.critic not in LOCAL_CRITICS and lo != hi:
             raise ValueError(
@@ -363,6 +375,7 @@ class TrainConfig:
             "gamma": (0 <= self.gamma < 1, "in [0, 1)"),
             "reward_scale": (self.reward_scale > 0, "> 0"),
             "collision_value": (True, "finite"),
+            "collision_forfeit": (self.collision_forfeit >= 0, ">= 0"),
             "grad_clip": (self.grad_clip >= 0, ">= 0"),
             "explore_noise": (self.explore_noise >= 0, ">= 0"),
             "explore_noise_final": (self.explore_noise_final >= 0, ">= 0"),

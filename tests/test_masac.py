@@ -110,6 +110,10 @@ def test_config_roundtrip_and_validation():
         make_train(dataclasses.replace(TINY, time_limit_terminal=True))
     with pytest.raises(ValueError, match="collision_value=-100.0 needs collision_terminal=True"):
         make_train(dataclasses.replace(TINY, collision_value=-100.0))
+    with pytest.raises(ValueError, match="collision_forfeit=1.0 needs collision_terminal=True"):
+        make_train(dataclasses.replace(TINY, collision_forfeit=1.0))
+    with pytest.raises(ValueError, match="collision_forfeit must be >= 0"):
+        make_train(dataclasses.replace(TINY, collision_terminal=True, collision_forfeit=-1.0))
     with pytest.raises(ValueError, match="collision_value_env_steps must be an int >= 0"):
         make_train(dataclasses.replace(TINY, collision_value_env_steps=-1))
     with pytest.raises(ValueError, match="collision_value must be finite"):
@@ -199,17 +203,27 @@ def test_bootstrap_mask_stops_only_colliding_active_robots_when_switched_on():
     np.testing.assert_array_equal(bootstrap_mask(term, hp, False)[0], np.zeros(n))
 
 
-def test_collision_tail_is_the_scaled_value_on_colliding_active_robots_only():
-    from masac_jax.algos.common import collision_tail
+def test_bootstrapped_value_adds_the_fixed_value_and_the_forfeit_on_colliding_robots_only():
+    from masac_jax.algos.common import bootstrapped_value
 
     b, hp = _two_worlds_one_collision()
-    hp = hp.replace(reward_scale=jnp.float32(2.0), collision_value=jnp.float32(-100.0))
-    want = np.zeros(b.active.shape, np.float32)
-    want[1, :2] = -100.0 * 2.0
-    np.testing.assert_array_equal(collision_tail(b, hp, True), want)
-    np.testing.assert_array_equal(collision_tail(b, hp, False), np.zeros_like(want))
-    zero = hp.replace(collision_value=jnp.float32(0.0))
-    np.testing.assert_array_equal(collision_tail(b, zero, True), np.zeros_like(want))
+    n = b.active.shape[1]
+    hp = hp.replace(
+        reward_scale=jnp.float32(2.0),
+        collision_value=jnp.float32(-10.0),
+        collision_forfeit=jnp.float32(2.0),
+    )
+    v = jnp.full((2, n), 3.0).at[1, 1].set(-4.0)  # robot 1's next value is negative
+    want = np.asarray(v).copy()
+    want[1, 0] = -10.0 * 2.0 - 2.0 * 3.0  # no bootstrap, the fixed value, twice the value lost
+    want[1, 1] = -10.0 * 2.0  # a negative next value is not forfeited
+    np.testing.assert_allclose(bootstrapped_value(b, hp, True, v), want)
+    np.testing.assert_allclose(bootstrapped_value(b, hp, False, v), v)
+    plain = hp.replace(collision_value=jnp.float32(0.0), collision_forfeit=jnp.float32(0.0))
+    np.testing.assert_allclose(bootstrapped_value(b, plain, True, v), np.where(want != v, 0, v))
+    # the team: world 1 stops bootstrapping, takes the fixed value per robot and one forfeit
+    team = bootstrapped_value(b, hp, True, jnp.full((2, 1), 3.0), team=True)
+    np.testing.assert_allclose(team, [[3.0], [2 * -10.0 * 2.0 - 2.0 * 3.0]])
 
 
 @pytest.mark.parametrize("critic", ("knn", "team"))

@@ -19,8 +19,8 @@ __all__ = [
     "Algorithm",
     "adam",
     "bootstrap_mask",
+    "bootstrapped_value",
     "collided",
-    "collision_tail",
     "make_actors",
     "make_critics",
     "masked_mean",
@@ -62,22 +62,37 @@ def bootstrap_mask(batch: Transition, hp: HParams, collision_terminal: bool) -> 
 
     A true terminal (``batch.terminated``) never bootstraps; a time-limit truncation does. With
     ``collision_terminal`` a robot that ``collided`` does not bootstrap either: its target is the
-    collision step's reward (plus ``collision_tail``). The robot drives on in the world; only its
-    value stops at the collision."""
+    collision step's reward (plus what ``bootstrapped_value`` adds). The robot drives on in the
+    world; only its value stops at the collision."""
     keep = jnp.broadcast_to(~batch.terminated[:, None], batch.active.shape)
     if collision_terminal:
         keep = keep & ~collided(batch, hp)
     return keep.astype(jnp.float32)
 
 
-def collision_tail(batch: Transition, hp: HParams, collision_terminal: bool) -> jax.Array:
-    """``[B, N]`` the value that stands in for the bootstrap of a robot that ``collided``:
-    ``hp.collision_value * reward_scale`` there, 0 elsewhere (everywhere without
-    ``collision_terminal``). A TD target is then ``r + gamma * (keep * V(s') + tail)``: a
-    collision forfeits a fixed value, whatever the steps left in the episode."""
+def bootstrapped_value(
+    batch: Transition, hp: HParams, collision_terminal: bool, v_next: jax.Array, team: bool = False
+) -> jax.Array:
+    """What a TD target adds, discounted, to the step's reward: ``keep * v_next`` (Eq. (6)-(8);
+    ``keep`` from ``bootstrap_mask``) and, for a robot that ``collided`` (with
+    ``collision_terminal``), ``hp.collision_value * reward_scale - hp.collision_forfeit *
+    max(v_next, 0)``: a fixed value, and a further share of the next state's value, so that a
+    collision forfeits ``1 + collision_forfeit`` times what ending its bootstrap alone loses.
+
+    ``v_next`` is ``[B, N]``, or ``[B, 1]`` with ``team``: the team stops bootstrapping when any
+    robot collides, takes the fixed value once per colliding robot and the forfeit once."""
+    keep = bootstrap_mask(batch, hp, collision_terminal)  # [B, N]
+    if team:
+        keep = keep.min(-1, keepdims=True)
     if not collision_terminal:
-        return jnp.zeros(batch.active.shape, jnp.float32)
-    return jnp.where(collided(batch, hp), hp.collision_value * hp.reward_scale, 0.0)
+        return keep * v_next
+    hit = collided(batch, hp)  # [B, N]
+    fixed = jnp.where(hit, hp.collision_value * hp.reward_scale, 0.0)
+    if team:
+        fixed = fixed.sum(-1, keepdims=True)
+        hit = hit.any(-1, keepdims=True)
+    forfeit = jnp.where(hit, hp.collision_forfeit * jnp.maximum(v_next, 0.0), 0.0)
+    return keep * v_next + fixed - forfeit
 
 
 def make_actors(config: TrainConfig, kind: str) -> Actors:

@@ -22,8 +22,7 @@ from flax import struct
 from masac_jax.algos.common import (
     Algorithm,
     adam,
-    bootstrap_mask,
-    collision_tail,
+    bootstrapped_value,
     init_networks,
     lr_factor,
     make_actors,
@@ -100,9 +99,8 @@ def _make(config: TrainConfig, name: str, twin: bool) -> Algorithm:
     def critic_loss(critic_params, state: DDPGState, batch: Transition, key, hp: HParams):
         next_a = target_actions(state, batch.next_obs, key)
         q_next = critics.q(state.target_critic_params, batch.next_critic_input(), next_a)
-        keep = bootstrap_mask(batch, hp, config.collision_terminal)
-        tail = collision_tail(batch, hp, config.collision_terminal)
-        target = batch.reward * hp.reward_scale + hp.gamma * (keep * q_next.min(axis=0) + tail)
+        v = bootstrapped_value(batch, hp, config.collision_terminal, q_next.min(axis=0))
+        target = batch.reward * hp.reward_scale + hp.gamma * v
         target = jax.lax.stop_gradient(target)  # [B, N]
         q = critics.q(critic_params, batch.critic_input(), batch.action)  # [H, B, N]
         loss = sum(masked_mean((q[h] - target) ** 2, batch.active) for h in range(q.shape[0]))

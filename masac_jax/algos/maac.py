@@ -25,8 +25,7 @@ from flax import struct
 from masac_jax.algos.common import (
     Algorithm,
     adam,
-    bootstrap_mask,
-    collision_tail,
+    bootstrapped_value,
     init_networks,
     lr_factor,
     make_actors,
@@ -69,10 +68,9 @@ def make_maac_losses(actors, critics, samples: int, collision_terminal: bool = F
     def critic_loss(critic_params, state: MAACState, batch: Transition, key, hp: HParams):
         next_a, next_logp = actors.sample(state.target_actor_params, batch.next_obs, key)
         q_next = critics.q(state.target_critic_params, batch.next_critic_input(), next_a)[0]
-        keep = bootstrap_mask(batch, hp, collision_terminal)
-        tail = collision_tail(batch, hp, collision_terminal)
         soft = q_next - hp.alpha_init * next_logp
-        target = batch.reward * hp.reward_scale + hp.gamma * (keep * soft + tail)
+        v = bootstrapped_value(batch, hp, collision_terminal, soft)
+        target = batch.reward * hp.reward_scale + hp.gamma * v
         target = jax.lax.stop_gradient(target)
         q = critics.q(critic_params, batch.critic_input(), batch.action)[0]
         loss = masked_mean((q - target) ** 2, batch.active)

@@ -24,8 +24,7 @@ from flax import struct
 from masac_jax.algos.common import (
     Algorithm,
     adam,
-    bootstrap_mask,
-    collision_tail,
+    bootstrapped_value,
     init_networks,
     lr_factor,
     make_actors,
@@ -71,18 +70,17 @@ def make_losses(
         next_a, next_logp = actors.sample(actor_params, batch.next_obs, key)  # [B,N,2], [B,N]
         q_next = critics.q(target_params, batch.next_critic_input(), next_a).min(axis=0)
         reward = batch.reward * hp.reward_scale  # [B, N]
-        keep = bootstrap_mask(batch, hp, collision_terminal)  # [B, N]
-        tail = collision_tail(batch, hp, collision_terminal)  # [B, N]
         if team:  # one value of the summed reward and the summed entropy bonus
             ent = jnp.sum(jnp.where(m, alpha * next_logp, 0.0), -1, keepdims=True)
             soft_v = q_next[:, :1] - ent
             reward = jnp.sum(jnp.where(m, reward, 0.0), -1, keepdims=True)
-            tail = jnp.sum(tail, -1, keepdims=True)
-            target = reward + hp.gamma * (keep.min(-1, keepdims=True) * soft_v + tail)  # [B, 1]
+            v = bootstrapped_value(batch, hp, collision_terminal, soft_v, team=True)
+            target = reward + hp.gamma * v  # [B, 1]
             q = critics.q(critic_params, batch.critic_input(), batch.action)[..., :1]
             mask = jnp.ones_like(target, bool)
         else:
-            target = reward + hp.gamma * (keep * (q_next - alpha * next_logp) + tail)  # [B, N]
+            v = bootstrapped_value(batch, hp, collision_terminal, q_next - alpha * next_logp)
+            target = reward + hp.gamma * v  # [B, N]
             q = critics.q(critic_params, batch.critic_input(), batch.action)  # [2, B, N]
             mask = m
         target = jax.lax.stop_gradient(target)
