@@ -104,10 +104,7 @@ def make_maac(config: TrainConfig) -> Algorithm:
     actors = make_actors(config, "gaussian")
     critics = make_critics(config, heads=1)
     critic_loss, actor_loss, _ = make_maac_losses(
-        actors,
-        critics,
-        config.maac_action_samples,
-        config.collision_terminal,
+        actors, critics, config.maac_action_samples, config.collision_terminal
     )
     tx_critic = adam(10.0 * config.num_robots)
     tx_actor = adam(config.maac_policy_grad_clip)

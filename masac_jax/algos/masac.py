@@ -55,10 +55,7 @@ class MASACState:
 
 
 def make_losses(
-    actors: Actors,
-    critics: Critics,
-    target_entropy: float,
-    collision_terminal: bool = False,
+    actors: Actors, critics: Critics, target_entropy: float, collision_terminal: bool = False
 ):
     """Returns ``(critic_loss, actor_loss, alpha_loss)``, each ``(...) -> (loss, aux)``."""
     team = critics.kind == "team"
@@ -110,10 +107,7 @@ def make_masac(config: TrainConfig) -> Algorithm:
     actors = make_actors(config, "gaussian")
     critics = make_critics(config, heads=2)
     critic_loss, actor_loss, alpha_loss = make_losses(
-        actors,
-        critics,
-        config.entropy_target,
-        config.collision_terminal,
+        actors, critics, config.entropy_target, config.collision_terminal
     )
     tx = adam(config.grad_clip)
     tx_alpha = optax.scale_by_adam()
