@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from envs import EnvParams, MultiRobotEnv
@@ -44,6 +45,17 @@ LOCAL = ("knn", "deepsets", "attention")
 def make_batch(key, config=TINY, b=8) -> Transition:
     """One transition per world of ``b`` fresh worlds stepped with random actions."""
     return _batch_jit(key, config.env, b)
+
+
+def make_piled_batch(key, config=TINY, b=8) -> Transition:
+    """``make_batch`` with every slot active and every robot ending its step on one point (so
+    every robot collides), nothing terminated."""
+    batch = make_batch(key, config, b)
+    return batch.replace(
+        next_pos=jnp.zeros_like(batch.next_pos),
+        active=jnp.ones_like(batch.active),
+        terminated=jnp.zeros_like(batch.terminated),
+    )
 
 
 def _transition(key, p: EnvParams, b: int) -> Transition:

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from configs import OPTIMIZED, TINY, allclose, make_batch
+from configs import OPTIMIZED, TINY, allclose, make_batch, make_piled_batch
 
 from masac_jax.algos import ALGORITHMS, learner_config, make_algorithm
 from masac_jax.algos.common import lr_factor, make_critics
@@ -76,12 +76,7 @@ def test_collision_value_shifts_every_learners_target_by_gamma_times_the_value(n
     def update(value, batch):
         return step(st, batch, jax.random.PRNGKey(2), hp.replace(collision_value=value))[0]
 
-    batch = make_batch(jax.random.PRNGKey(1))
-    piled = batch.replace(
-        next_pos=jnp.zeros_like(batch.next_pos),
-        active=jnp.ones_like(batch.active),
-        terminated=jnp.zeros_like(batch.terminated),
-    )
+    piled = make_piled_batch(jax.random.PRNGKey(1))
     gamma = TINY.gamma
     want = update(jnp.float32(0.0), piled.replace(reward=piled.reward + gamma * -100.0))
     assert allclose(update(jnp.float32(-100.0), piled), want, atol=1e-5)

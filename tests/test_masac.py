@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from configs import LOCAL, MIXED, TINY, allclose, init_algo, make_batch
+from configs import LOCAL, MIXED, TINY, allclose, init_algo, make_batch, make_piled_batch
 
 from envs import EnvParams, MultiRobotEnv, obs_layout
 from masac_jax.algos import ALGORITHMS, learner_config, make_algorithm
@@ -234,12 +234,7 @@ def test_collision_value_enters_the_target_as_gamma_times_the_value(critic):
     cfg = dataclasses.replace(TINY, critic=critic)
     algo, st = init_algo(cfg)
     hp = cfg.default_hparams()
-    batch = make_batch(jax.random.PRNGKey(1))
-    piled = batch.replace(
-        next_pos=jnp.zeros_like(batch.next_pos),
-        active=jnp.ones_like(batch.active),
-        terminated=jnp.zeros_like(batch.terminated),
-    )
+    piled = make_piled_batch(jax.random.PRNGKey(1))
 
     critic_loss, _, _ = make_losses(algo.actors, _critics(cfg), -2.0, True)
 
@@ -256,14 +251,9 @@ def test_collision_value_enters_the_target_as_gamma_times_the_value(critic):
 
 @pytest.mark.parametrize("critic", ("knn", "team"))
 def test_collision_terminal_target_ignores_the_next_value_after_a_collision(critic):
-    batch = make_batch(jax.random.PRNGKey(1))
-    assert batch.active.shape[1] >= 2
     # Every robot of every world collides: all active robots in one point.
-    piled = batch.replace(
-        next_pos=jnp.zeros_like(batch.next_pos),
-        active=jnp.ones_like(batch.active),
-        terminated=jnp.zeros_like(batch.terminated),
-    )
+    piled = make_piled_batch(jax.random.PRNGKey(1))
+    assert piled.active.shape[1] >= 2
     assert not _uses_next_value(critic, piled, collision_terminal=True)
     assert _uses_next_value(critic, piled, collision_terminal=False)
 
