@@ -280,16 +280,10 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"TrainConfig.{name} must be an int >= 1, got {value!r}")
-        steps = self.collision_value_env_steps
-        if not isinstance(steps, int) or isinstance(steps, bool) or steps < 0:
-            raise ValueError(
-                f"TrainConfig.collision_value_env_steps must be an int >= 0, got {steps!r}"
-            )
-        if not isinstance(self.curriculum_env_steps, int) or self.curriculum_env_steps < 0:
-            raise ValueError(
-                "TrainConfig.curriculum_env_steps must be an int >= 0, "
-                f"got {self.curriculum_env_steps!r}"
-            )
+        for name in ("curriculum_env_steps", "collision_value_env_steps"):
+            steps = getattr(self, name)
+            if not isinstance(steps, int) or isinstance(steps, bool) or steps < 0:
+                raise ValueError(f"TrainConfig.{name} must be an int >= 0, got {steps!r}")
         for name in ("final_collision_penalty", "final_margin_penalty", "final_margin_slope"):
             if not math.isfinite(float(getattr(self, name))):
                 raise ValueError(f"TrainConfig.{name} must be finite, got {getattr(self, name)!r}")
