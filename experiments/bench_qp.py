@@ -251,7 +251,12 @@ def main() -> None:
         default=list(SOLVER_LABELS),
         help="JAX solvers timed beside C OSQP (listed in this order, whatever the order given)",
     )
-    ap.add_argument("--c-max", type=int, default=48, help="most problems C OSQP solves per batch")
+    ap.add_argument(
+        "--c-max",
+        type=int,
+        default=None,
+        help="most problems C OSQP solves per batch (default 48, with --quick 6)",
+    )
     ap.add_argument("--boxosqp-max", type=int, default=4, help="largest batch for BoxOSQP")
     ap.add_argument(
         "--segments",
@@ -266,8 +271,8 @@ def main() -> None:
     solvers = [s for s in SOLVER_LABELS if s in args.solvers]  # the table's order, once each
     t0 = time.perf_counter()
     if sizes:
-        batches(sizes, 1 if args.quick else args.reps, 6 if args.quick else args.c_max,
-                args.boxosqp_max, solvers)  # fmt: skip
+        c_max = (6 if args.quick else 48) if args.c_max is None else args.c_max
+        batches(sizes, 1 if args.quick else args.reps, c_max, args.boxosqp_max, solvers)
     segs = ([50] if args.quick else [50, 100, 200]) if args.segments is None else args.segments
     if segs:
         lengths(segs, 4 if args.quick else 16, 1 if args.quick else args.reps)
