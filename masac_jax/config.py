@@ -126,6 +126,13 @@ class TrainConfig:
     """MAAC: global-norm clip of the actor gradient (the authors' 0.5)."""
     tau: float = 0.005
     """Polyak rate of the target critics (paper: 0.005)."""
+    actor_average: float = 0.0
+    """Polyak rate of an average of the actor's parameters, taken once per iteration after its
+    updates (``Trainer.policy_params``). With a rate in ``(0, 1)`` the evaluations, the policies
+    read from checkpoints and the exported policy are this average rather than the learner's
+    latest actor, which smooths the deterministic policy's swings from one checkpoint to the next
+    (0.001: about the last 1000 iterations). 0 keeps no average: the latest actor, the paper's
+    reading. In ``[0, 1)``; our addition."""
     target_entropy: float | None = None
     """Target entropy per robot, Eq. (14); ``None`` means ``-dim(A) = -2``."""
     log_std_min: float = -5.0
@@ -361,6 +368,7 @@ class TrainConfig:
             )
         checks = {
             "tau": (0 < self.tau <= 1, "in (0, 1]"),
+            "actor_average": (0 <= self.actor_average < 1, "in [0, 1)"),
             "alpha_init": (self.alpha_init > 0, "> 0"),
             "lr_actor": (self.lr_actor > 0, "> 0"),
             "lr_critic": (self.lr_critic > 0, "> 0"),

@@ -307,7 +307,7 @@ def load_policies(
     if restored is None:
         raise FileNotFoundError(f"no readable checkpoint in {run_dir / 'checkpoints'}")
     s, state = restored
-    actors = trainer.algorithm.actor_params(state.algo)
+    actors = trainer.policy_params(state)
     kind = trainer.algorithm.actors.kind
     return [
         Policy.from_config(

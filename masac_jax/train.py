@@ -18,6 +18,7 @@ from flax import struct
 
 from envs import EnvParams, EnvState, MultiRobotEnv
 from masac_jax.algos import Algorithm, make_algorithm
+from masac_jax.algos.common import polyak
 from masac_jax.buffer import BufferState, Transition, buffer_add, buffer_init, buffer_sample
 from masac_jax.config import HParams, TrainConfig
 from masac_jax.evaluate import evaluate_case
@@ -39,6 +40,7 @@ class TrainState:
     ep_return: jax.Array  # [E] running team return of the current episodes
     ep_reached: jax.Array  # [E, N] robot has reached its goal in the current episode
     ep_collided: jax.Array  # [E] some pair collided in the current episode
+    actor_avg: Any = None  # leaves as the learner's actor parameters; None without actor_average
 
 
 class Trainer(NamedTuple):
@@ -54,6 +56,9 @@ class Trainer(NamedTuple):
     learner: Callable[[HParams, jax.Array], HParams]
     """The learner's hyper-parameters after a number of world-steps (the collision value ramped
     in)."""
+    policy_params: Callable[[TrainState], Any]
+    """The actor parameters a ``Policy`` keeps: the average with ``actor_average``, else the
+    learner's latest actor."""
 
 
 def make_train(
@@ -84,8 +89,9 @@ def make_train(
             goal=z,
             active=jnp.zeros((n,), bool),
         )
+        algo_state = algo.init(k_algo, hp)
         return TrainState(
-            algo=algo.init(k_algo, hp),
+            algo=algo_state,
             buffer=buffer_init(example, config.capacity),
             env_state=env_state,
             obs=obs,
@@ -95,6 +101,7 @@ def make_train(
             ep_return=jnp.zeros((e,)),
             ep_reached=jnp.zeros((e, n), bool),
             ep_collided=jnp.zeros((e,), bool),
+            actor_avg=algo.actor_params(algo_state) if config.actor_average else None,
         )
 
     def world(hp: HParams, env_steps: jax.Array):
@@ -182,7 +189,11 @@ def make_train(
             one_update, (ts.algo, k_up), None, length=config.updates_per_iter
         )
         m = jax.tree.map(lambda x: x.mean(0), m)
-        return ts.replace(algo=algo_state, key=key, iters=ts.iters + 1), (stats, m)
+        avg = ts.actor_avg
+        if config.actor_average:
+            avg = polyak(algo.actor_params(algo_state), avg, config.actor_average)
+        ts = ts.replace(algo=algo_state, key=key, iters=ts.iters + 1, actor_avg=avg)
+        return ts, (stats, m)
 
     def warmup(ts: TrainState, hp: HParams) -> TrainState:
         if config.warmup_iters == 0:
@@ -213,10 +224,14 @@ def make_train(
         ts = warmup(init(key, hp), hp)
         return jax.lax.scan(lambda c, _: chunk(c, hp), ts, None, length=config.num_chunks)
 
+    def policy_params(ts: TrainState) -> Any:
+        return ts.actor_avg if config.actor_average else algo.actor_params(ts.algo)
+
     def evaluate_state(ts: TrainState) -> dict[str, jax.Array]:
-        """Validation metrics: each of ``config.eval_cases`` (keys ``case/metric``), their means
-        (plain metric names) and ``score``, the mean of success minus collision share."""
-        actor = algo.actor_params(ts.algo)
+        """Validation metrics of ``policy_params``: each of ``config.eval_cases`` (keys
+        ``case/metric``), their means (plain metric names) and ``score``, the mean of success
+        minus collision share."""
+        actor = policy_params(ts)
         controller = lambda k, obs, s: algo.actors.deterministic(actor, obs)
         out: dict[str, jax.Array] = {}
         per_case = [
@@ -230,4 +245,6 @@ def make_train(
         out["score"] = out["success"] - out["collision_episode"]
         return out
 
-    return Trainer(config, algo, init, warmup, chunk, train, evaluate_state, world, learner)
+    return Trainer(
+        config, algo, init, warmup, chunk, train, evaluate_state, world, learner, policy_params
+    )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import jax
@@ -486,6 +487,43 @@ def test_chunk_compiles_once(tiny_run):
     ts, _ = f(ts, hp)
     ts, _ = f(ts, hp.replace(alpha_init=jnp.float32(0.3)))
     assert len(traces) == 1
+
+
+def test_actor_average_is_the_polyak_average_that_evaluations_and_checkpoints_read(tmp_path):
+    """With ``actor_average``, each iteration moves the average towards the learner's actor at
+    that rate; ``evaluate`` and ``load_policy`` read the average. Without it the state holds no
+    average and the policy is the learner's latest actor."""
+    from masac_jax.algos.common import polyak
+    from masac_jax.checkpoint import Checkpointer
+    from masac_jax.policy import load_policy
+
+    cfg = dataclasses.replace(TINY, actor_average=0.25, iters_per_chunk=1)
+    tr, hp = make_train(cfg), cfg.default_hparams()
+    actor = lambda ts: tr.algorithm.actor_params(ts.algo)
+    ts0 = jax.jit(tr.warmup)(jax.jit(tr.init)(jax.random.PRNGKey(0), hp), hp)
+    assert allclose(ts0.actor_avg, actor(ts0), atol=0)
+    chunk = jax.jit(tr.chunk)
+    ts1, _ = chunk(ts0, hp)
+    ts2, _ = chunk(ts1, hp)
+    for before, after in ((ts0, ts1), (ts1, ts2)):
+        expected = polyak(actor(after), before.actor_avg, 0.25)
+        assert allclose(after.actor_avg, expected, atol=1e-7)
+    assert not allclose(ts2.actor_avg, actor(ts2), atol=1e-6)
+    assert tr.policy_params(ts2) is ts2.actor_avg
+    det = lambda k, obs, s: tr.algorithm.actors.deterministic(ts2.actor_avg, obs)
+    want = evaluate_case(det, "random3", cfg.env, cfg.eval_episodes, split="val")
+    got = jax.jit(tr.evaluate)(ts2)
+    assert float(got["random3/min_distance"]) == pytest.approx(float(want["min_distance"]))
+    meta = {"config": config_to_dict(cfg), "num_seeds": 1}
+    with Checkpointer(tmp_path / "run" / "checkpoints") as ck:
+        ck.save(1, jax.tree.map(lambda x: x[None], ts2), meta, {"eval_score": 0.0})
+    (tmp_path / "run" / "config.json").write_text(json.dumps(meta))
+    assert allclose(load_policy(tmp_path / "run").actor_params, ts2.actor_avg, atol=0)
+    off = make_train(TINY)
+    ts = jax.jit(off.init)(jax.random.PRNGKey(0), TINY.default_hparams())
+    assert ts.actor_avg is None and off.policy_params(ts) is ts.algo.actor_params
+    with pytest.raises(ValueError, match=r"TrainConfig.actor_average must be in \[0, 1\)"):
+        dataclasses.replace(TINY, actor_average=1.0).validate()
 
 
 def test_evaluate_uses_validation_scenes_and_deterministic_actions(tiny_run):
