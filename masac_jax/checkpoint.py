@@ -32,10 +32,12 @@ def config_mismatch(
     saved: dict[str, Any], current: dict[str, Any], prefix: str = "", source: str = "checkpoint"
 ) -> list[str]:
     """``name (SOURCE: saved, now: current)`` for every field whose value differs, with dotted
-    names for nested fields (the fields of ``RESUMABLE_FIELDS`` excepted). A field that ``saved``
-    lacks, added since it was written, counts at its default (``canonical_config_dict``)."""
-    if not prefix and saved:
-        saved = canonical_config_dict(saved)
+    names for nested fields (the fields of ``RESUMABLE_FIELDS`` excepted). A field that either
+    dict lacks, added since it was written, counts at its default (``canonical_config_dict``):
+    ``current`` may itself be an older run's ``config.json``, as ``load_policies`` reads it."""
+    if not prefix:
+        saved = canonical_config_dict(saved) if saved else saved
+        current = canonical_config_dict(current) if current else current
     out = []
     for name in sorted(set(saved) | set(current)):
         if not prefix and name in RESUMABLE_FIELDS:

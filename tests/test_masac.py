@@ -492,7 +492,8 @@ def test_chunk_compiles_once(tiny_run):
 def test_actor_average_is_the_polyak_average_that_evaluations_and_checkpoints_read(tmp_path):
     """With ``actor_average``, each iteration moves the average towards the learner's actor at
     that rate; ``evaluate`` and ``load_policy`` read the average. Without it the state holds no
-    average and the policy is the learner's latest actor."""
+    average, the policy is the learner's latest actor, and a run written before the field
+    existed loads."""
     from masac_jax.algos.common import polyak
     from masac_jax.checkpoint import Checkpointer
     from masac_jax.policy import load_policy
@@ -522,6 +523,13 @@ def test_actor_average_is_the_polyak_average_that_evaluations_and_checkpoints_re
     off = make_train(TINY)
     ts = jax.jit(off.init)(jax.random.PRNGKey(0), TINY.default_hparams())
     assert ts.actor_avg is None and off.policy_params(ts) is ts.algo.actor_params
+    # a run written before the field existed (its config.json and checkpoint lack it) still loads
+    meta = {"config": config_to_dict(TINY), "num_seeds": 1}
+    del meta["config"]["actor_average"]
+    with Checkpointer(tmp_path / "old" / "checkpoints") as ck:
+        ck.save(1, jax.tree.map(lambda x: x[None], ts), meta, {"eval_score": 0.0})
+    (tmp_path / "old" / "config.json").write_text(json.dumps(meta))
+    assert allclose(load_policy(tmp_path / "old").actor_params, ts.algo.actor_params, atol=0)
     with pytest.raises(ValueError, match=r"TrainConfig.actor_average must be in \[0, 1\)"):
         dataclasses.replace(TINY, actor_average=1.0).validate()
 
