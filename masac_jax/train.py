@@ -23,7 +23,7 @@ from masac_jax.buffer import BufferState, Transition, buffer_add, buffer_init, b
 from masac_jax.config import HParams, TrainConfig
 from masac_jax.evaluate import evaluate_case
 
-__all__ = ["TrainState", "Trainer", "make_train"]
+__all__ = ["AveragedTrainState", "TrainState", "Trainer", "make_train"]
 
 
 @struct.dataclass
@@ -40,7 +40,15 @@ class TrainState:
     ep_return: jax.Array  # [E] running team return of the current episodes
     ep_reached: jax.Array  # [E, N] robot has reached its goal in the current episode
     ep_collided: jax.Array  # [E] some pair collided in the current episode
-    actor_avg: Any = None  # leaves as the learner's actor parameters; None without actor_average
+
+
+@struct.dataclass
+class AveragedTrainState(TrainState):
+    """``TrainState`` with ``TrainConfig.actor_average``'s average of the actor; without it the
+    state is a plain ``TrainState``, so that checkpoints written before the field existed keep
+    their tree."""
+
+    actor_avg: Any  # leaves as the learner's actor parameters
 
 
 class Trainer(NamedTuple):
@@ -90,7 +98,10 @@ def make_train(
             active=jnp.zeros((n,), bool),
         )
         algo_state = algo.init(k_algo, hp)
-        return TrainState(
+        fields = {}
+        if config.actor_average:
+            fields["actor_avg"] = algo.actor_params(algo_state)
+        return (AveragedTrainState if config.actor_average else TrainState)(
             algo=algo_state,
             buffer=buffer_init(example, config.capacity),
             env_state=env_state,
@@ -101,7 +112,7 @@ def make_train(
             ep_return=jnp.zeros((e,)),
             ep_reached=jnp.zeros((e, n), bool),
             ep_collided=jnp.zeros((e,), bool),
-            actor_avg=algo.actor_params(algo_state) if config.actor_average else None,
+            **fields,
         )
 
     def world(hp: HParams, env_steps: jax.Array):
@@ -189,10 +200,10 @@ def make_train(
             one_update, (ts.algo, k_up), None, length=config.updates_per_iter
         )
         m = jax.tree.map(lambda x: x.mean(0), m)
-        avg = ts.actor_avg
+        ts = ts.replace(algo=algo_state, key=key, iters=ts.iters + 1)
         if config.actor_average:
-            avg = polyak(algo.actor_params(algo_state), avg, config.actor_average)
-        ts = ts.replace(algo=algo_state, key=key, iters=ts.iters + 1, actor_avg=avg)
+            avg = polyak(algo.actor_params(algo_state), ts.actor_avg, config.actor_average)
+            ts = ts.replace(actor_avg=avg)
         return ts, (stats, m)
 
     def warmup(ts: TrainState, hp: HParams) -> TrainState:

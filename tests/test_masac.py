@@ -522,7 +522,7 @@ def test_actor_average_is_the_polyak_average_that_evaluations_and_checkpoints_re
     assert allclose(load_policy(tmp_path / "run").actor_params, ts2.actor_avg, atol=0)
     off = make_train(TINY)
     ts = jax.jit(off.init)(jax.random.PRNGKey(0), TINY.default_hparams())
-    assert ts.actor_avg is None and off.policy_params(ts) is ts.algo.actor_params
+    assert not hasattr(ts, "actor_avg") and off.policy_params(ts) is ts.algo.actor_params
     # a run written before the field existed (its config.json and checkpoint lack it) still loads
     meta = {"config": config_to_dict(TINY), "num_seeds": 1}
     del meta["config"]["actor_average"]
