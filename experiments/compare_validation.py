@@ -3,6 +3,7 @@
     python -m experiments.compare_validation RUN_DIR [RUN_DIR ...] --out FILE.json
     python -m experiments.compare_validation runs/a runs/b --out v.json --cases random3=500
     python -m experiments.compare_validation runs/a --failures --out v.json   # and why robots fail
+    python -m experiments.compare_validation runs/a --average-last 2 --out v.json  # mean weights
 
 For every run, the kept checkpoint ``export_policy.select_on_validation`` picks (the best mean
 validation score over seeds) and every seed's deterministic policy there, evaluated on
@@ -24,8 +25,9 @@ import numpy as np
 
 from experiments._cli import command, command_line, parser, write_json
 from experiments.export_policy import case_metrics, select_on_validation
+from masac_jax.checkpoint import Checkpointer
 from masac_jax.evaluate import CASES, STALL_SPEED, STALL_WINDOW
-from masac_jax.policy import load_policies
+from masac_jax.policy import average_policies, load_policies
 
 DEFAULT_CASES = {
     "random3": 500,
@@ -57,16 +59,36 @@ def _mean_rows(rows: list[dict], cases: dict[str, int], keys) -> dict:
     return {c: {k: round(float(np.mean([r[c][k] for r in rows])), 4) for k in keys} for c in cases}
 
 
-def compare(run_dirs: list[Path], cases: dict[str, int], failures: bool = False) -> dict:
+def averaged_steps(run: Path, step: int, last: int) -> list[int]:
+    """The ``last`` newest kept checkpoints of ``run`` up to and including ``step`` (fewer if
+    the run kept fewer)."""
+    with Checkpointer(run / "checkpoints") as ck:
+        kept = ck.steps()
+    return sorted(s for s in kept if s <= step)[-last:]
+
+
+def compare(
+    run_dirs: list[Path], cases: dict[str, int], failures: bool = False, average_last: int = 1
+) -> dict:
     """``{"policies": {label: {case: [success, collision_episode]}}, "means": {...}}`` for
     every seed of every run at its validation-chosen checkpoint (3 decimals); with ``failures``
     also ``"failures"`` and ``"failure_means"`` (``case_metrics(..., failures=True)``, from the
-    same rollouts), in the same layout."""
+    same rollouts), in the same layout. With ``average_last`` K > 1 each seed's policy is the
+    mean of its actor parameters at the K newest kept checkpoints up to the chosen one
+    (``average_policies``)."""
     policies, means, fails, fail_means = {}, {}, {}, {}
     for run in run_dirs:
         step, _ = select_on_validation(run)
+        steps = averaged_steps(run, step, average_last)
+        per_step = [load_policies(run, s) for s in steps]
+        seeds = [
+            average_policies(list(p)) if len(p) > 1 else p[0] for p in zip(*per_step, strict=True)
+        ]
+        where = f"checkpoint chunk {step}"
+        if len(steps) > 1:
+            where = f"checkpoints chunks {', '.join(map(str, steps))} averaged"
         rows, frows = [], []
-        for seed, pol in enumerate(load_policies(run, step)):
+        for seed, pol in enumerate(seeds):
             row, fail = {}, {}
             for name, n in cases.items():
                 m = case_metrics(pol, name, n, "val", failures)
@@ -77,10 +99,10 @@ def compare(run_dirs: list[Path], cases: dict[str, int], failures: bool = False)
                         "moving": round(m["moving"], 4),
                         "distance_left": round(m["distance_left"], 3),
                     }
-            label = f"{run} seed {seed}, checkpoint chunk {step}"
+            label = f"{run} seed {seed}, {where}"
             policies[label] = row
             rows.append(row)
-            print(f"{run} seed {seed} @ {step}: {row}", flush=True)
+            print(f"{run} seed {seed} @ {where}: {row}", flush=True)
             if failures:
                 fails[label] = fail
                 frows.append(fail)
@@ -113,12 +135,22 @@ def _parser():
         action="store_true",
         help="also how the robots that never reached their goal ended: stalled or still moving",
     )
+    ap.add_argument(
+        "--average-last",
+        type=int,
+        default=1,
+        metavar="K",
+        help="each seed's policy is the mean of its actor parameters at the K newest kept "
+        "checkpoints up to the chosen one (default 1: the chosen checkpoint alone)",
+    )
     return ap
 
 
 def main(argv: list[str] | None = None) -> dict:
     args = _parser().parse_args(argv)
     cases = parse_cases(args.cases)
+    if args.average_last < 1:
+        raise ValueError(f"--average-last must be an int >= 1, got {args.average_last}")
     for run in args.run_dirs:
         if not (run / "config.json").exists():
             raise ValueError(f"run_dirs: {run} is not a training run directory (no config.json)")
@@ -128,6 +160,12 @@ def main(argv: list[str] | None = None) -> dict:
         + ", ".join(f"{c} {n}" for c, n in cases.items())
         + "; each seed at the checkpoint experiments.export_policy chose on the run's eval.csv"
         + (
+            f", its actor parameters averaged over the {args.average_last} newest kept "
+            "checkpoints up to that one"
+            if args.average_last > 1
+            else ""
+        )
+        + (
             "; failures: shares of the robots that never reached their goal and ended stalled "
             f"(mean speed over the last {STALL_WINDOW} steps below {STALL_SPEED} m/s) or still "
             "moving, mean distance left by such a robot (m)"
@@ -135,7 +173,7 @@ def main(argv: list[str] | None = None) -> dict:
             else ""
         ),
         "command": command_line("compare_validation", argv),
-        **compare(args.run_dirs, cases, args.failures),
+        **compare(args.run_dirs, cases, args.failures, args.average_last),
     }
     write_json(args.out, doc)
     print(f"wrote {args.out}")

@@ -27,6 +27,7 @@ __all__ = [
     "PRETRAINED",
     "PRETRAINED_DIR",
     "Policy",
+    "average_policies",
     "load_policies",
     "load_policy",
     "load_pretrained",
@@ -241,6 +242,28 @@ class Policy:
             info,
             config.action_range,
         )
+
+
+def average_policies(policies: list[Policy]) -> Policy:
+    """One policy whose actor parameters are the element-wise mean of ``policies``' (the same
+    kind, widths, world fields and number of actors), such as one seed's policies at several
+    checkpoints of its run: a post-hoc average of its late policies, as
+    ``TrainConfig.actor_average`` keeps during training. The first policy's ``info`` is kept,
+    with ``averaged`` set to the count."""
+    if not policies:
+        raise ValueError("policies must hold at least one Policy, got none")
+    first = policies[0]
+    for i, pol in enumerate(policies[1:], 1):
+        same = (pol.kind, pol.actor_hidden, pol.num_actors, pol.env_fields)
+        if same != (first.kind, first.actor_hidden, first.num_actors, first.env_fields):
+            raise ValueError(
+                f"policies[{i}] differs from policies[0] in kind, widths, actors or world fields; "
+                "only policies of one architecture and world can be averaged"
+            )
+    mean = jax.tree.map(lambda *xs: jnp.mean(jnp.stack(xs), 0), *[p.actor_params for p in policies])
+    out = first.with_params(mean)
+    out.info = {**first.info, "averaged": len(policies)}
+    return out
 
 
 def load_pretrained(name: str = "masac") -> Policy:

@@ -609,6 +609,52 @@ def test_compare_validation_scores_every_seed_and_their_mean(run_dir, tmp_path):
         compare_validation.main([str(tmp_path), "--out", str(out)])
 
 
+def test_compare_validation_averages_each_seeds_weights_over_the_last_checkpoints(
+    run_dir, tmp_path, monkeypatch
+):
+    """``--average-last 2``: each seed is scored at the mean of its actor parameters at the
+    chosen checkpoint and the kept one before it (``average_policies``), and says so."""
+    import shutil
+
+    from experiments import compare_validation
+    from masac_jax.checkpoint import Checkpointer
+    from masac_jax.config import config_from_dict
+    from masac_jax.policy import load_policies
+    from masac_jax.train import make_train
+
+    run = tmp_path / "run"
+    shutil.copytree(run_dir, run)
+    meta = json.loads((run / "config.json").read_text())
+    trainer = make_train(config_from_dict(meta["config"]))
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in (7, 8)])
+    hp = jax.tree.map(lambda v: jnp.full((2,), v), trainer.config.default_hparams())
+    with Checkpointer(run / "checkpoints") as ck:  # eval.csv's chunk 1 scores higher: chosen
+        ck.save(2, jax.jit(jax.vmap(trainer.init))(keys, hp), meta, {"eval_score": 0.2})
+    scored = []
+    metrics = compare_validation.case_metrics
+    monkeypatch.setattr(
+        compare_validation,
+        "case_metrics",
+        lambda pol, *a, **k: scored.append(pol) or metrics(pol, *a, **k),
+    )
+    out = tmp_path / "v.json"
+    doc = compare_validation.main([str(run), "--out", str(out), "--cases", "random3=3",
+                                   "--average-last", "2"])  # fmt: skip
+    assert "averaged over the 2 newest kept checkpoints" in doc["what"]
+    assert len(scored) == 2
+    both = zip(load_policies(run, 1), load_policies(run, 2), strict=True)
+    for seed, (one, two) in enumerate(both):
+        assert f"{run} seed {seed}, checkpoints chunks 1, 2 averaged" in doc["policies"]
+        leaves = [jax.tree.leaves(p.actor_params) for p in (one, two, scored[seed])]
+        for x, y, m in zip(*leaves, strict=True):
+            np.testing.assert_allclose(m, (np.asarray(x) + np.asarray(y)) / 2, rtol=1e-6)
+        assert not all(np.allclose(x, y) for x, y in zip(*leaves[:2], strict=True))
+    assert compare_validation.averaged_steps(run, 2, 5) == [1, 2]
+    assert compare_validation.averaged_steps(run, 1, 2) == [1]
+    with pytest.raises(ValueError, match="--average-last must be an int >= 1, got 0"):
+        compare_validation.main([str(run), "--out", str(out), "--average-last", "0"])
+
+
 def test_case_metrics_compiles_once_for_every_seed_and_scores_each_seeds_own_params():
     from experiments import export_policy as ep
     from masac_jax.evaluate import CASES, evaluate_case

@@ -154,3 +154,22 @@ def test_learners_without_a_shipped_policy_say_how_to_make_one(monkeypatch, tmp_
     pol, label = load_frontend("maddpg")
     assert label == "MADDPG (shipped policy)" and pol.kind == "deterministic"
     assert load_frontend(tmp_path / "maddpg")[1] == "MADDPG (maddpg)"
+
+
+def test_average_policies_is_the_mean_of_the_actor_parameters_and_refuses_other_architectures():
+    from policies import random_policy
+
+    from masac_jax.policy import average_policies
+
+    a, b = random_policy(seed=0, hidden=(8,)), random_policy(seed=1, hidden=(8,))
+    a.info = {"seed": 0}
+    avg = average_policies([a, b])
+    for x, y, m in zip(*(jax.tree.leaves(p.actor_params) for p in (a, b, avg)), strict=True):
+        np.testing.assert_allclose(m, (np.asarray(x) + np.asarray(y)) / 2, rtol=1e-6)
+    obs = jax.random.normal(jax.random.PRNGKey(2), (3, a.obs_dim))
+    assert not np.allclose(avg.act(obs), a.act(obs)) and not np.allclose(avg.act(obs), b.act(obs))
+    assert avg.info == {"seed": 0, "averaged": 2} and a.info == {"seed": 0}
+    with pytest.raises(ValueError, match=r"policies\[1\] differs from policies\[0\]"):
+        average_policies([a, random_policy(seed=1, hidden=(16,))])
+    with pytest.raises(ValueError, match="policies must hold at least one Policy"):
+        average_policies([])
