@@ -16,6 +16,7 @@ _EXPORTS = {
     "HybridPlanner": "masac_jax.planner",
     "PlanResult": "masac_jax.planner",
     "Policy": "masac_jax.policy",
+    "average_policies": "masac_jax.policy",
     "load_policy": "masac_jax.policy",
     "load_pretrained": "masac_jax.policy",
     "TrainState": "masac_jax.train",
