@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -11,6 +13,7 @@ import numpy as np
 from envs import EnvParams, MultiRobotEnv
 from masac_jax.algos import make_algorithm
 from masac_jax.buffer import Transition
+from masac_jax.checkpoint import Checkpointer
 from masac_jax.config import TrainConfig
 
 # The tests run at XLA's CPU optimization level 0 (``conftest.py``); the few whose programs run
@@ -86,6 +89,16 @@ _batch_jit = jax.jit(_transition, static_argnums=(2,))
 def init_algo(config):
     algo = make_algorithm(config)
     return algo, jax.jit(algo.init)(jax.random.PRNGKey(0), config.default_hparams())
+
+
+def write_run(out: Path, state, meta: dict, step: int = 1, score: float = 0.0) -> Path:
+    """A run directory as experiments.train lays it out, without the training: ``state`` (a
+    member axis first) as checkpoint ``step`` with validation score ``score``, and ``meta``
+    (``{"config": ..., "num_seeds": ...}``) in the checkpoint and in ``config.json``."""
+    with Checkpointer(out / "checkpoints") as ck:
+        ck.save(step, state, meta, {"eval_score": score})
+    (out / "config.json").write_text(json.dumps(meta))
+    return out
 
 
 def allclose(a, b, atol=1e-6) -> bool:

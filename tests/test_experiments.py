@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from configs import write_run
 from policies import random_policy
 
 import qp
@@ -58,25 +59,25 @@ def _tiny_config():
     )
 
 
+def _initial_states(trainer, seeds: tuple[int, ...]):
+    """``trainer.init`` of each PRNG seed at the config's hyper-parameters, stacked on a leading
+    member axis (what a run of ``len(seeds)`` members checkpoints)."""
+    keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+    hp = jax.tree.map(lambda v: jnp.full((len(seeds),), v), trainer.config.default_hparams())
+    return jax.jit(jax.vmap(trainer.init))(keys, hp)
+
+
 def _tiny_run(out: Path, algorithm: str) -> Path:
     """A 2-seed run directory of ``algorithm`` with one checkpoint of its initial state and an
     ``eval.csv`` of two evaluations (the layout experiments.train writes, without the
     training)."""
     from masac_jax.algos import learner_config
-    from masac_jax.checkpoint import Checkpointer
     from masac_jax.config import config_to_dict
     from masac_jax.train import make_train
 
     config = learner_config(_tiny_config(), algorithm)
-    trainer = make_train(config)
-    seeds = 2
-    keys = jnp.stack([jax.random.PRNGKey(s) for s in range(seeds)])
-    hp = jax.tree.map(lambda v: jnp.full((seeds,), v), config.default_hparams())
-    state = jax.jit(jax.vmap(trainer.init))(keys, hp)
-    meta = {"config": config_to_dict(config), "num_seeds": seeds}
-    with Checkpointer(out / "checkpoints") as ck:
-        ck.save(1, state, meta, {"eval_score": 0.0})
-    (out / "config.json").write_text(json.dumps(meta))
+    state = _initial_states(make_train(config), (0, 1))
+    write_run(out, state, {"config": config_to_dict(config), "num_seeds": 2})
     rows = ["chunk,seed,success,collision_episode,env_steps"]
     rows += [f"{c},{s},{0.1 * (c + s)},0.0,{32 * (c + 1)}" for c in (0, 1) for s in (0, 1)]
     (out / "eval.csv").write_text("\n".join(rows) + "\n")
@@ -617,7 +618,6 @@ def test_compare_validation_averages_each_seeds_weights_over_the_last_checkpoint
     import shutil
 
     from experiments import compare_validation
-    from masac_jax.checkpoint import Checkpointer
     from masac_jax.config import config_from_dict
     from masac_jax.policy import load_policies
     from masac_jax.train import make_train
@@ -625,11 +625,8 @@ def test_compare_validation_averages_each_seeds_weights_over_the_last_checkpoint
     run = tmp_path / "run"
     shutil.copytree(run_dir, run)
     meta = json.loads((run / "config.json").read_text())
-    trainer = make_train(config_from_dict(meta["config"]))
-    keys = jnp.stack([jax.random.PRNGKey(s) for s in (7, 8)])
-    hp = jax.tree.map(lambda v: jnp.full((2,), v), trainer.config.default_hparams())
-    with Checkpointer(run / "checkpoints") as ck:  # eval.csv's chunk 1 scores higher: chosen
-        ck.save(2, jax.jit(jax.vmap(trainer.init))(keys, hp), meta, {"eval_score": 0.2})
+    state = _initial_states(make_train(config_from_dict(meta["config"])), (7, 8))
+    write_run(run, state, meta, step=2, score=0.2)  # eval.csv's chunk 1 scores higher: chosen
     scored = []
     metrics = compare_validation.case_metrics
     monkeypatch.setattr(

@@ -3,14 +3,22 @@
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from configs import LOCAL, MIXED, TINY, allclose, init_algo, make_batch, make_piled_batch
+from configs import (
+    LOCAL,
+    MIXED,
+    TINY,
+    allclose,
+    init_algo,
+    make_batch,
+    make_piled_batch,
+    write_run,
+)
 
 from envs import EnvParams, MultiRobotEnv, obs_layout
 from masac_jax.algos import ALGORITHMS, learner_config, make_algorithm
@@ -495,7 +503,6 @@ def test_actor_average_is_the_polyak_average_that_evaluations_and_checkpoints_re
     average, the policy is the learner's latest actor, and a run written before the field
     existed loads."""
     from masac_jax.algos.common import polyak
-    from masac_jax.checkpoint import Checkpointer
     from masac_jax.policy import load_policy
 
     cfg = dataclasses.replace(TINY, actor_average=0.25, iters_per_chunk=1)
@@ -516,20 +523,16 @@ def test_actor_average_is_the_polyak_average_that_evaluations_and_checkpoints_re
     got = jax.jit(tr.evaluate)(ts2)
     assert float(got["random3/min_distance"]) == pytest.approx(float(want["min_distance"]))
     meta = {"config": config_to_dict(cfg), "num_seeds": 1}
-    with Checkpointer(tmp_path / "run" / "checkpoints") as ck:
-        ck.save(1, jax.tree.map(lambda x: x[None], ts2), meta, {"eval_score": 0.0})
-    (tmp_path / "run" / "config.json").write_text(json.dumps(meta))
-    assert allclose(load_policy(tmp_path / "run").actor_params, ts2.actor_avg, atol=0)
+    run = write_run(tmp_path / "run", jax.tree.map(lambda x: x[None], ts2), meta)
+    assert allclose(load_policy(run).actor_params, ts2.actor_avg, atol=0)
     off = make_train(TINY)
     ts = jax.jit(off.init)(jax.random.PRNGKey(0), TINY.default_hparams())
     assert not hasattr(ts, "actor_avg") and off.policy_params(ts) is ts.algo.actor_params
     # a run written before the field existed (its config.json and checkpoint lack it) still loads
     meta = {"config": config_to_dict(TINY), "num_seeds": 1}
     del meta["config"]["actor_average"]
-    with Checkpointer(tmp_path / "old" / "checkpoints") as ck:
-        ck.save(1, jax.tree.map(lambda x: x[None], ts), meta, {"eval_score": 0.0})
-    (tmp_path / "old" / "config.json").write_text(json.dumps(meta))
-    assert allclose(load_policy(tmp_path / "old").actor_params, ts.algo.actor_params, atol=0)
+    old = write_run(tmp_path / "old", jax.tree.map(lambda x: x[None], ts), meta)
+    assert allclose(load_policy(old).actor_params, ts.algo.actor_params, atol=0)
     with pytest.raises(ValueError, match=r"TrainConfig.actor_average must be in \[0, 1\)"):
         dataclasses.replace(TINY, actor_average=1.0).validate()
 
