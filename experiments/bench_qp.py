@@ -11,12 +11,12 @@ each robot's QP has the world's action, step-action and arena rows and the separ
 its teammates (``qp.smooth(waypoints, 0.1, world=EnvParams())``). Per batch size (scenes), in one
 process: the default solver (``auto``: the interior point with its banded float64 Newton system),
 the interior point with the dense float32 one (``dense``), ADMM with the per-sample projection,
-jaxopt's BoxOSQP (small batches only) and C OSQP (``osqp``, eps 1e-3, a Python loop that updates
-one solver's matrix and bounds per problem, on at most ``--c-max`` problems: its time per problem
-does not depend on the batch) on exactly the same scaled reduced problems. Accuracy is against a
-float64 interior point (KKT residual 1e-9): relative snap-cost error and the largest violation
-(relative to the bound). Times are per trajectory, the median of repeated calls after a first
-(compiling) call.
+jaxopt's BoxOSQP (small batches only) and C OSQP (``osqp``, eps 1e-3, at most ``--c-iters``
+iterations, a Python loop that updates one solver's matrix and bounds per problem, on at most
+``--c-max`` problems: its time per problem does not depend on the batch) on exactly the same
+scaled reduced problems. Accuracy is against a float64 interior point (KKT residual 1e-9):
+relative snap-cost error and the largest violation (relative to the bound). Times are per
+trajectory, the median of repeated calls after a first (compiling) call.
 
 **Episode length.** The same at 50, 100 and 200 segments (a robot driven by the world with
 saturated actions, one trajectory per problem, no separation): the default solver (its banded
@@ -92,7 +92,9 @@ SOLVER_OPTIONS = {
 """``qp.smooth`` options of each ``--solvers`` entry."""
 
 
-def batches(sizes: list[int], reps: int, c_max: int, box_max: int, solvers: list[str]) -> None:
+def batches(
+    sizes: list[int], reps: int, c_max: int, box_max: int, solvers: list[str], c_iters: int
+) -> None:
     world = EnvParams()
     pool = _pool(max(sizes))
     st = Static(tuple([DT] * 50), qp.SmoothOptions(), qp.SolverOptions(), qp.WorldModel(), 3)
@@ -108,7 +110,8 @@ def batches(sizes: list[int], reps: int, c_max: int, box_max: int, solvers: list
           f"reference (float64 interior point, {3 * ref_n} trajectories, {int(solved.sum())} "
           f"solved, KKT residual {res[solved].max():.0e}, the rest without a feasible point): "
           f"{time.perf_counter() - t0:.0f} s")  # fmt: skip
-    print(f"device: {jax.devices()[0].device_kind}, jax {jax.__version__}, float32\n")
+    print(f"device: {jax.devices()[0].device_kind}, jax {jax.__version__}, float32; C OSQP: at "
+          f"most {c_iters} iterations\n")  # fmt: skip
     print("| scenes | solver | ms / trajectory | x C osqp | first call (s) | converged | steps "
           "(median / max) | rel. snap-cost error (median / max) | max violation |")  # fmt: skip
     print("|---:|---|---:|---:|---:|---:|---:|---:|---:|")
@@ -116,7 +119,7 @@ def batches(sizes: list[int], reps: int, c_max: int, box_max: int, solvers: list
         w = pool[:b]
         n_s = max(1, min(b, c_max // 3))  # scenes C OSQP solves
         pb = problem(st, w[:n_s])
-        r = osqp_solve(pb, eps=1e-3, max_iter=20000)
+        r = osqp_solve(pb, eps=1e-3, max_iter=c_iters)
         c_ms = 1e3 * r.seconds / pb.num
         c_coeffs = coefficients(pb, r.xi)
         data = np.concatenate([w[:n_s].reshape(-1, 51, 2), np.zeros((pb.num, 4, 2))], 1)
@@ -170,7 +173,9 @@ def _saturated(steps: int) -> np.ndarray:
     return np.concatenate([np.zeros((1, 1, 2)), np.asarray(pos)[None]], 1)
 
 
-def _sparse_osqp(steps: int, waypoints: np.ndarray, world: qp.WorldModel) -> tuple[float, int]:
+def _sparse_osqp(
+    steps: int, waypoints: np.ndarray, world: qp.WorldModel, c_iters: int
+) -> tuple[float, int]:
     """C OSQP on the sparse form of one trajectory's QP (both axes): the polynomial coefficients
     as variables, the equalities (start, end, continuity) as rows with ``l = u``, every sample row
     local to its segment. Returns seconds (setup included) and iterations."""
@@ -199,12 +204,12 @@ def _sparse_osqp(steps: int, waypoints: np.ndarray, world: qp.WorldModel) -> tup
     t0 = time.perf_counter()
     s = osqp.OSQP()
     s.setup(P=sp.csc_matrix(hess), q=np.zeros(hess.shape[0]), A=a.tocsc(), l=lower, u=upper,
-            eps_abs=1e-3, eps_rel=1e-3, max_iter=20000, verbose=False)  # fmt: skip
+            eps_abs=1e-3, eps_rel=1e-3, max_iter=c_iters, verbose=False)  # fmt: skip
     res = s.solve(raise_error=False)
     return time.perf_counter() - t0, int(res.info.iter)
 
 
-def lengths(segments: list[int], batch: int, reps: int) -> None:
+def lengths(segments: list[int], batch: int, reps: int, c_iters: int) -> None:
     world = EnvParams(arena_half_size=50.0)
     wm = qp.WorldModel.from_env(world)
     print(
@@ -223,8 +228,8 @@ def lengths(segments: list[int], batch: int, reps: int) -> None:
         _, sec_d = _time(fd, reps)
         it_d = int(np.max(fd().status.iterations))
         st = Static(tuple([DT] * k), qp.SmoothOptions(), qp.SolverOptions(), wm, 1)
-        r = osqp_solve(problem(st, w), eps=1e-3, max_iter=20000)
-        t_sparse, it_sparse = _sparse_osqp(k, w, wm)
+        r = osqp_solve(problem(st, w), eps=1e-3, max_iter=c_iters)
+        t_sparse, it_sparse = _sparse_osqp(k, w, wm, c_iters)
         print(
             f"| {k} | {st.qp.num_vars} / {st.qp.num_rows} | {1e3 * sec / batch:.1f} | "
             f"{int(np.max(tr.status.iterations))} | {1e3 * sec_d / batch:.1f} | {it_d} | "
@@ -257,6 +262,12 @@ def main() -> None:
         default=None,
         help="most problems C OSQP solves per batch (default 48, with --quick 6)",
     )
+    ap.add_argument(
+        "--c-iters",
+        type=int,
+        default=20000,
+        help="C OSQP's iteration cap (a scene with no feasible point runs to it)",
+    )
     ap.add_argument("--boxosqp-max", type=int, default=4, help="largest batch for BoxOSQP")
     ap.add_argument(
         "--segments",
@@ -267,15 +278,19 @@ def main() -> None:
     )
     ap.add_argument("--reps", type=int, default=3)
     args = ap.parse_args()
+    if args.c_iters < 1:
+        ap.error(f"--c-iters must be >= 1, got {args.c_iters}")
     sizes = ([1, 4] if args.quick else [1, 64, 256]) if args.batches is None else args.batches
     solvers = [s for s in SOLVER_LABELS if s in args.solvers]  # the table's order, once each
     t0 = time.perf_counter()
     if sizes:
         c_max = (6 if args.quick else 48) if args.c_max is None else args.c_max
-        batches(sizes, 1 if args.quick else args.reps, c_max, args.boxosqp_max, solvers)
+        batches(
+            sizes, 1 if args.quick else args.reps, c_max, args.boxosqp_max, solvers, args.c_iters
+        )
     segs = ([50] if args.quick else [50, 100, 200]) if args.segments is None else args.segments
     if segs:
-        lengths(segs, 4 if args.quick else 16, 1 if args.quick else args.reps)
+        lengths(segs, 4 if args.quick else 16, 1 if args.quick else args.reps, args.c_iters)
     print(f"\ntotal {time.perf_counter() - t0:.0f} s")
 
 

@@ -146,8 +146,10 @@ def test_readme_commands_run_as_written():
 
 def test_bench_qp_runs_small():
     """The QP benchmark on two scenes, C OSQP on one of them (``--c-max 3``, which ``--quick``
-    keeps), and a 20-segment sweep: both tables and the ratio lines."""
+    keeps) with its iteration cap lowered (the scene has trajectories with no feasible point,
+    which run to the cap), and a 20-segment sweep: both tables and the ratio lines."""
     args = ["--quick", "--batches", "2", "--solvers", "auto", "dense", "--c-max", "3"]
+    args += ["--c-iters", "3000"]
     args += ["--segments", "20"]
     got = _run([sys.executable, "-m", "experiments.bench_qp", *args], timeout=300)
     assert got.returncode == 0, got.stderr[-2000:]
@@ -155,6 +157,7 @@ def test_bench_qp_runs_small():
     assert "| 2 | interior point, dense float32 Newton system |" in got.stdout
     assert "scenes 2: the banded Newton system is" in got.stdout
     assert "| 2 | C osqp eps 1e-3 (3 traj.) |" in got.stdout
+    assert "C OSQP: at most 3000 iterations" in got.stdout
     assert "scenes 2: the interior point is" in got.stdout
     assert "ADMM" not in got.stdout and "BoxOSQP" not in got.stdout  # --solvers auto
     assert re.search(r"^\| 20 \| 38 / 138 \|", got.stdout, re.M), got.stdout
