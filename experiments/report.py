@@ -632,7 +632,8 @@ def failures_md(res: dict[str, Any]) -> str:
 
 
 SHIPPED_CURVES = (
-    ("ctg99long", "`cpu` preset (`runs/ctg99long`, shipped)"),
+    ("aavgf2long", "`cpu` preset (`runs/aavgf2long`, shipped)"),
+    ("ctg99long", "without the forfeit and the average (`runs/ctg99long`)"),
     ("ct3", "discount 0.97 (`runs/ct3`)"),
     ("g97long", "bootstrap through collisions, 500k (`runs/g97long`)"),
     ("ar125long", "gamma 0.95 (`runs/ar125long`)"),

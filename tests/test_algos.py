@@ -272,6 +272,8 @@ def test_learner_learns_two_robot_task_with_interaction(name):
         buffer_size=50_000,
         gamma=0.95,  # the discount LEARN_BUDGET was measured at (the preset's is 0.99)
         collision_terminal=False,  # as LEARN_BUDGET was measured (the preset's is True)
+        collision_forfeit=0.0,  # needs collision_terminal
+        actor_average=0.0,  # the check reads the latest actor, as LEARN_BUDGET was measured
         total_env_steps=LEARN_BUDGET[name],
         warmup_env_steps=2_000,
         iters_per_chunk=250,

@@ -75,9 +75,9 @@ def test_default_preset_is_mixed_team_and_local():
     assert np.isfinite(p.env.sensing_radius)
 
 
-def test_default_preset_is_the_shipped_runs_config_but_for_its_length():
-    """The docs' claim: the shipped policy's run is the `cpu` preset, trained past the preset's
-    end, and the preset's last chunk is the checkpoint that was shipped."""
+def test_default_preset_is_the_shipped_runs_config():
+    """The docs' claim: the shipped policy's run is the `cpu` preset, field for field, and the
+    shipped checkpoint is one of its chunks."""
     import json
     from pathlib import Path
 
@@ -88,8 +88,8 @@ def test_default_preset_is_the_shipped_runs_config_but_for_its_length():
     saved = json.loads((training / f"{Path(info['run_dir']).name}_config.json").read_text())
     run = config_from_dict(saved["config"])
     preset = PRESETS["cpu"]
-    assert dataclasses.replace(run, total_env_steps=preset.total_env_steps) == preset
-    assert preset.num_chunks == info["chunk"]
+    assert run == preset
+    assert 0 < info["chunk"] <= preset.num_chunks
 
 
 def test_config_roundtrip_and_validation():
