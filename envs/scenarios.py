@@ -11,6 +11,7 @@ or jittered) so the set is uniform.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 
@@ -26,6 +27,7 @@ __all__ = [
     "circle_swap",
     "crossing",
     "get",
+    "lane_tables",
     "one_sided",
     "density_arena",
     "random",
@@ -347,3 +349,25 @@ def scenario_arena(name: str, num_robots: int | None = None) -> tuple[int, float
     if name == "circle_swap":
         return n, max(1.0, _circle_radius(n) + WALL_MARGIN)
     return n, 1.0
+
+
+@functools.lru_cache(maxsize=8)
+def lane_tables(num_slots: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The lane scenes of every team size up to ``num_slots``, padded, for training
+    (``EnvParams.lane_fraction``): ``starts, goals [2, num_slots + 1, num_slots, 2]`` and the
+    arena half-sizes ``[2, num_slots + 1]``, indexed ``[kind, n]`` with kind 0 ``one_sided(n)``
+    and kind 1 ``bilateral(n)`` (``one_sided(n)`` again for an odd ``n``, which ``bilateral``
+    does not take). Unused slots are zero; ``n = 0`` is all zero in a 1 m arena."""
+    if not isinstance(num_slots, int | np.integer) or num_slots < 1:
+        raise ValueError(f"lane_tables: num_slots must be an int >= 1, got {num_slots!r}")
+    starts = np.zeros((2, num_slots + 1, num_slots, 2), np.float32)
+    goals = np.zeros_like(starts)
+    half = np.ones((2, num_slots + 1), np.float32)
+    for n in range(1, num_slots + 1):
+        for kind in (0, 1):
+            name = "bilateral" if kind and n % 2 == 0 else "one_sided"
+            with jax.ensure_compile_time_eval():  # concrete even when called under a trace
+                s, g = (np.asarray(x) for x in SCENARIOS[name](None, n))
+            starts[kind, n, :n], goals[kind, n, :n] = s, g
+            half[kind, n] = scenario_arena(name, n)[1]
+    return starts, goals, half

@@ -39,6 +39,11 @@ MIRRORS = np.array(
 """The reflections of a mirror scene (``EnvParams.mirror_fraction``), ``[4, 2, 2]``: across the
 x axis, the diagonal y = x, the y axis and the diagonal y = -x, the square arena's symmetry
 lines."""
+ROTATIONS = np.array(
+    [[[1, 0], [0, 1]], [[0, -1], [1, 0]], [[-1, 0], [0, -1]], [[0, 1], [-1, 0]]], np.float32
+)
+"""The turns of a lane scene (``EnvParams.lane_fraction``), ``[4, 2, 2]``: by 0, 90, 180 and 270
+degrees, the square arena's rotations."""
 
 
 @struct.dataclass
@@ -66,6 +71,18 @@ class EnvParams:
     four, uniform), so that streams of robots meet head-on and cross in the middle as in
     ``one_sided`` and ``bilateral`` (our addition; 0: every scene ``random``). The goals keep the
     starts' pairwise distances and stay inside the square arena."""
+    lane_fraction: float = 0.0
+    """Share of the training scenes (``reset``) that are *lane* scenes: ``one_sided(n)`` or
+    ``bilateral(n)`` (one of the two, uniform; ``one_sided`` for an odd team) at the episode's
+    team size ``n``, in that scene's own arena (``scenarios.scenario_arena``), turned by a
+    multiple of 90 degrees (uniform) and jittered by ``lane_jitter``: the layouts of the fixed
+    evaluation scenes, so a policy trained with it is no longer held out from their layout, only
+    from their draws (our addition; 0: no lane scene). Drawn after the mirror scene and replacing
+    it."""
+    lane_jitter: float = 0.05
+    """Uniform noise (metres, per axis, on starts and goals) of a lane scene; at most
+    ``(scenarios.LANE_SPACING - safe_distance) / 2`` so that the rows stay ``safe_distance``
+    apart (0.05 at the defaults: the fixed evaluation scenes' jitter)."""
     dt: float = 0.1
     """Integration step in seconds (one front-end waypoint per step)."""
     damping: float = 0.25
@@ -275,6 +292,17 @@ def validate_params(params: EnvParams) -> None:
         check(name, np.isfinite, "finite")
     check("margin_progress", lambda v: (v >= 0) & (v <= 1), "in [0, 1]")
     check("mirror_fraction", lambda v: (v >= 0) & (v <= 1), "in [0, 1]")
+    check("lane_fraction", lambda v: (v >= 0) & (v <= 1), "in [0, 1]")
+    check("lane_jitter", lambda v: np.isfinite(v) & (v >= 0), ">= 0 and finite")
+    lane = ("lane_fraction", "lane_jitter", "safe_distance")
+    if all(_concrete(getattr(params, f)) for f in lane) and float(params.lane_fraction) > 0:
+        most = (_scen.LANE_SPACING - float(params.safe_distance)) / 2
+        if float(params.lane_jitter) > most + 1e-9:
+            raise ValueError(
+                f"EnvParams.lane_jitter must be in [0, {most:.3g}] (lane rows stand "
+                f"{_scen.LANE_SPACING} m apart and robots safe_distance={params.safe_distance} "
+                f"apart) when lane_fraction > 0, got {params.lane_jitter!r}"
+            )
     for name in ("density_min", "density_max"):
         check(name, lambda v: np.isfinite(v) & (v >= 0), ">= 0 and finite")
     names = ("density_min", "density_max", "safe_distance", "arena_half_size")
@@ -431,7 +459,8 @@ class MultiRobotEnv:
     ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
         """A scene of the training distribution: ``starts, goals [N, 2]``, the active mask
         ``[N]`` (the first ``n`` slots, ``n`` uniform in ``team_range``) and the arena ``h``; a
-        ``random`` scene, or with probability ``mirror_fraction`` its mirror scene."""
+        ``random`` scene, with probability ``mirror_fraction`` its mirror scene, and with
+        probability ``lane_fraction`` a lane scene in its own arena instead."""
         k_team, k_scene = jax.random.split(key)
         lo, hi = params.team_range
         n_slots = params.num_robots
@@ -448,6 +477,23 @@ class MultiRobotEnv:
         reflect = jnp.asarray(MIRRORS)[jnp.minimum(jnp.floor(u_m[1] * 4).astype(jnp.int32), 3)]
         use = (u_m[0] < params.mirror_fraction) & active[:, None]
         goals = jnp.where(use, starts @ reflect.T, goals)
+        # the lane scene on a third stream: with lane_fraction = 0 the scenes above are unchanged
+        k_lane = jax.random.fold_in(key, 2)
+        u_l = jax.random.uniform(k_lane, (3,))
+        kind = (u_l[1] < 0.5).astype(jnp.int32)
+        quarter = jnp.minimum(jnp.floor(u_l[2] * 4).astype(jnp.int32), 3)
+        turn = jnp.asarray(ROTATIONS)[quarter]
+        table_s, table_g, table_h = _scen.lane_tables(n_slots)
+        ks, kg = jax.random.split(jax.random.fold_in(k_lane, 1))
+        noise = lambda k: jax.random.uniform(
+            k, (n_slots, 2), minval=-params.lane_jitter, maxval=params.lane_jitter
+        )
+        lane_s = jnp.asarray(table_s)[kind, n] @ turn.T + noise(ks)
+        lane_g = jnp.asarray(table_g)[kind, n] @ turn.T + noise(kg)
+        lane = (u_l[0] < params.lane_fraction) & active[:, None]
+        starts = jnp.where(lane, lane_s, starts)
+        goals = jnp.where(lane, lane_g, goals)
+        h = jnp.where(u_l[0] < params.lane_fraction, jnp.asarray(table_h)[kind, n], h)
         return starts, goals, active, h
 
     def reset(self, key: jax.Array, params: EnvParams) -> tuple[jax.Array, EnvState]:

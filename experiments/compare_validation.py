@@ -68,17 +68,21 @@ def averaged_steps(run: Path, step: int, last: int) -> list[int]:
 
 
 def compare(
-    run_dirs: list[Path], cases: dict[str, int], failures: bool = False, average_last: int = 1
+    run_dirs: list[Path],
+    cases: dict[str, int],
+    failures: bool = False,
+    average_last: int = 1,
+    after: int = 0,
 ) -> dict:
     """``{"policies": {label: {case: [success, collision_episode]}}, "means": {...}}`` for
     every seed of every run at its validation-chosen checkpoint (3 decimals); with ``failures``
     also ``"failures"`` and ``"failure_means"`` (``case_metrics(..., failures=True)``, from the
     same rollouts), in the same layout. With ``average_last`` K > 1 each seed's policy is the
     mean of its actor parameters at the K newest kept checkpoints up to the chosen one
-    (``average_policies``)."""
+    (``average_policies``). ``after``: choose only among checkpoints past that chunk."""
     policies, means, fails, fail_means = {}, {}, {}, {}
     for run in run_dirs:
-        step, _ = select_on_validation(run)
+        step, _ = select_on_validation(run, after)
         steps = averaged_steps(run, step, average_last)
         per_step = [load_policies(run, s) for s in steps]
         seeds = [
@@ -143,6 +147,14 @@ def _parser():
         help="each seed's policy is the mean of its actor parameters at the K newest kept "
         "checkpoints up to the chosen one (default 1: the chosen checkpoint alone)",
     )
+    ap.add_argument(
+        "--after",
+        type=int,
+        default=0,
+        metavar="CHUNK",
+        help="choose only among the checkpoints past this chunk, the part a continued run added "
+        "(default 0: every kept checkpoint)",
+    )
     return ap
 
 
@@ -151,6 +163,8 @@ def main(argv: list[str] | None = None) -> dict:
     cases = parse_cases(args.cases)
     if args.average_last < 1:
         raise ValueError(f"--average-last must be an int >= 1, got {args.average_last}")
+    if args.after < 0:
+        raise ValueError(f"--after must be an int >= 0 (a checkpoint chunk), got {args.after}")
     for run in args.run_dirs:
         if not (run / "config.json").exists():
             raise ValueError(f"run_dirs: {run} is not a training run directory (no config.json)")
@@ -165,6 +179,7 @@ def main(argv: list[str] | None = None) -> dict:
             if args.average_last > 1
             else ""
         )
+        + (f", among the checkpoints past chunk {args.after}" if args.after else "")
         + (
             "; failures: shares of the robots that never reached their goal and ended stalled "
             f"(mean speed over the last {STALL_WINDOW} steps below {STALL_SPEED} m/s) or still "
@@ -173,7 +188,7 @@ def main(argv: list[str] | None = None) -> dict:
             else ""
         ),
         "command": command_line("compare_validation", argv),
-        **compare(args.run_dirs, cases, args.failures, args.average_last),
+        **compare(args.run_dirs, cases, args.failures, args.average_last, args.after),
     }
     write_json(args.out, doc)
     print(f"wrote {args.out}")

@@ -105,11 +105,14 @@ def policy_report(policy: Policy, episodes: int = 100, split: str = "test") -> d
     return out
 
 
-def select_on_validation(run_dir: Path) -> tuple[int, int]:
+def select_on_validation(run_dir: Path, after: int = 0) -> tuple[int, int]:
     """``(step, seed)``: the kept checkpoint with the best mean validation score over seeds, and
-    the best seed there (score: success minus collision share, as in ``eval.csv``)."""
+    the best seed there (score: success minus collision share, as in ``eval.csv``). ``after``:
+    only checkpoints past that chunk (a continued run's new part)."""
+    if not isinstance(after, int) or after < 0:
+        raise ValueError(f"after must be an int >= 0 (a checkpoint chunk), got {after!r}")
     with Checkpointer(run_dir / "checkpoints") as ck:
-        steps = ck.steps()
+        steps = [s for s in ck.steps() if s > after]
     path = run_dir / "eval.csv"
     if not steps or not path.exists():
         raise FileNotFoundError(f"{run_dir}: no checkpoints or no eval.csv to select on")

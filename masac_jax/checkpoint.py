@@ -22,10 +22,29 @@ import orbax.checkpoint as ocp
 
 from masac_jax.config import canonical_config_dict
 
-__all__ = ["Checkpointer", "config_mismatch", "RESUMABLE_FIELDS"]
+__all__ = ["Checkpointer", "config_mismatch", "LATER_STAGE_FIELDS", "RESUMABLE_FIELDS"]
 
 # Fields that may change between a run and its resumption.
 RESUMABLE_FIELDS = frozenset({"total_env_steps", "eval_every_chunks", "eval_episodes"})
+
+# The lane stage's fields (``env.lane_fraction`` from ``lane_from_env_steps`` on): a checkpoint
+# written without lane scenes, before the stage the current config starts, is the state that
+# config had reached too, so resuming from it may add the stage.
+LATER_STAGE_FIELDS = frozenset({"env.lane_fraction", "env.lane_jitter", "lane_from_env_steps"})
+
+
+def chunk_env_steps(config: dict[str, Any], step: int) -> int:
+    """World-steps a run of ``config`` (a config dict) has taken after ``step`` chunks."""
+    c = canonical_config_dict(config)
+    per_chunk = c["iters_per_chunk"] * c["steps_per_iter"] * c["num_envs"]
+    return c["warmup_env_steps"] + step * per_chunk
+
+
+def before_later_stage(saved: dict[str, Any], current: dict[str, Any], step: int) -> bool:
+    """Whether checkpoint ``step`` of ``saved`` had no lane scene and lies before ``current``'s
+    lane stage, so the two configs' runs agree up to it (``LATER_STAGE_FIELDS``)."""
+    s, c = canonical_config_dict(saved), canonical_config_dict(current)
+    return s["env"]["lane_fraction"] == 0 and c["lane_from_env_steps"] >= chunk_env_steps(c, step)
 
 
 def config_mismatch(
@@ -112,7 +131,8 @@ class Checkpointer:
     ) -> tuple[int, Any] | None:
         """The newest readable checkpoint (or ``step``) as ``(step, state)``; ``None`` if none.
 
-        ``meta["config"]`` and ``meta["num_seeds"]`` must match the stored ones. An unreadable
+        ``meta["config"]`` and ``meta["num_seeds"]`` must match the stored ones (but for a lane
+        stage that starts after the step, ``before_later_stage``). An unreadable
         step is skipped with a warning and, with ``quarantine``, moved aside (``quarantine``).
         """
         steps = [step] if step is not None else sorted(self.steps(), reverse=True)
@@ -139,6 +159,8 @@ class Checkpointer:
                 skip(s, "unreadable", err)
                 continue
             diff = config_mismatch(saved.get("config", {}), meta["config"])
+            if diff and before_later_stage(saved.get("config", {}), meta["config"], s):
+                diff = [d for d in diff if d.split(" ", 1)[0] not in LATER_STAGE_FIELDS]
             if saved.get("num_seeds") != meta["num_seeds"]:
                 diff.append(
                     f"num_seeds (checkpoint: {saved.get('num_seeds')}, now: {meta['num_seeds']})"

@@ -202,6 +202,10 @@ class TrainConfig:
     """``EnvParams.margin_penalty`` at the end of the curriculum."""
     final_margin_slope: float = 1.0
     """``EnvParams.margin_slope`` at the end of the curriculum."""
+    lane_from_env_steps: int = 0
+    """World-steps before the lane scenes of ``env.lane_fraction`` begin: until then every
+    training scene is drawn as with ``lane_fraction = 0`` (0: from the start). Lets a run add the
+    fixed scenes' layouts to training once the robots can reach their goals."""
     eval_episodes: int = 200
     """Validation scenes per case and evaluation (keys disjoint from training and from the test
     scenes that results are reported on)."""
@@ -287,7 +291,7 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"TrainConfig.{name} must be an int >= 1, got {value!r}")
-        for name in ("curriculum_env_steps", "collision_value_env_steps"):
+        for name in ("curriculum_env_steps", "collision_value_env_steps", "lane_from_env_steps"):
             steps = getattr(self, name)
             if not isinstance(steps, int) or isinstance(steps, bool) or steps < 0:
                 raise ValueError(f"TrainConfig.{name} must be an int >= 0, got {steps!r}")

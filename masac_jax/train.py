@@ -82,7 +82,7 @@ def make_train(
 
     def init(key: jax.Array, hp: HParams) -> TrainState:
         k_algo, k_env, k_run = jax.random.split(key, 3)
-        obs, env_state = env.reset_batch(k_env, hp.env, e)
+        obs, env_state = env.reset_batch(k_env, world(hp, jnp.zeros((), jnp.int32)), e)
         z = jnp.zeros((n, 2))
         example = Transition(
             obs=obs[0],
@@ -116,12 +116,16 @@ def make_train(
         )
 
     def world(hp: HParams, env_steps: jax.Array):
-        """The training world at ``env_steps``: the penalty curriculum applied to ``hp.env``."""
+        """The training world at ``env_steps``: the penalty curriculum applied to ``hp.env``, and
+        no lane scene before ``lane_from_env_steps``."""
+        e = hp.env
+        if config.lane_from_env_steps:
+            later = env_steps >= config.lane_from_env_steps
+            e = e.replace(lane_fraction=jnp.where(later, e.lane_fraction, 0.0))
         if not config.curriculum_env_steps:
-            return hp.env
+            return e
         frac = jnp.clip(env_steps / config.curriculum_env_steps, 0.0, 1.0)
         mix = lambda a, b: a + frac * (b - a)
-        e = hp.env
         return e.replace(
             collision_penalty=mix(e.collision_penalty, config.final_collision_penalty),
             margin_penalty=mix(e.margin_penalty, config.final_margin_penalty),

@@ -506,6 +506,65 @@ def test_mirror_scenes_reflect_the_starts_and_leave_random_scenes_unchanged():
         ENV.reset(keys[0], base.replace(mirror_fraction=1.5))
 
 
+def test_lane_scenes_are_the_fixed_scenes_turned_and_jittered_in_their_own_arena():
+    """``lane_fraction``: about that share of the training scenes is ``one_sided(n)`` or
+    ``bilateral(n)`` (``one_sided`` for an odd team) at the episode's team size, turned by a
+    multiple of 90 degrees (all four occur) and jittered by at most ``lane_jitter``, in that
+    scene's arena, robots ``safe_distance`` apart; the other scenes are exactly the plain ones
+    (the lane draw has its own key stream)."""
+    base = EnvParams(num_robots=12, min_team_size=2, density_min=0.75, density_max=1.75)
+    draw = jax.jit(jax.vmap(ENV.sample_scene, in_axes=(0, None)))
+    keys = jax.random.split(jax.random.PRNGKey(5), 400)
+    plain = [np.asarray(a) for a in draw(keys, base)]
+    mixed = [np.asarray(a) for a in draw(keys, base.replace(lane_fraction=0.5))]
+    np.testing.assert_array_equal(plain[2], mixed[2])  # the same teams
+    turns = [np.array([[1, 0], [0, 1]]), np.array([[0, -1], [1, 0]])]
+    turns += [-t for t in turns]
+    lanes, seen_turns, seen_kinds = 0, set(), set()
+    for i in range(len(keys)):
+        starts, goals, active, h = (m[i] for m in mixed)
+        if np.array_equal(starts, plain[0][i]):
+            np.testing.assert_array_equal(goals, plain[1][i])
+            assert h == plain[3][i]
+            continue
+        lanes += 1
+        n = int(active.sum())
+        fits = []
+        for name in ("one_sided", "bilateral") if n % 2 == 0 else ("one_sided",):
+            s0, g0 = (np.asarray(x) for x in scenarios.get(name)(None, n))
+            for k, t in enumerate(turns):
+                ds, dg = starts[:n] - s0 @ t.T, goals[:n] - g0 @ t.T
+                if max(np.abs(ds).max(), np.abs(dg).max()) <= 0.05 + 1e-6:
+                    fits.append((name, k))
+                    assert h == pytest.approx(scenarios.scenario_arena(name, n)[1])
+        assert len(fits) == 1, (i, n, fits)
+        seen_kinds.add(fits[0][0])
+        seen_turns.add(fits[0][1])
+        assert np.abs(starts[:n]).max() <= h and np.abs(goals[:n]).max() <= h
+        assert min(min_pair_distance(starts[:n]).min(), min_pair_distance(goals[:n]).min()) >= 0.3
+        np.testing.assert_array_equal(starts[n:], plain[0][i][n:])  # padded slots untouched
+    assert 0.4 < lanes / len(keys) < 0.6
+    assert seen_turns == {0, 1, 2, 3} and seen_kinds == {"one_sided", "bilateral"}
+    with pytest.raises(ValueError, match=r"lane_fraction must be in \[0, 1\]"):
+        ENV.reset(keys[0], base.replace(lane_fraction=-0.1))
+    with pytest.raises(ValueError, match=r"lane_jitter must be in \[0, 0.05\]"):
+        ENV.reset(keys[0], base.replace(lane_fraction=0.25, lane_jitter=0.06))
+    ENV.reset(keys[0], base.replace(lane_jitter=0.06))  # no lane scene: any jitter is unused
+
+
+def test_lane_tables_hold_each_team_size_padded():
+    starts, goals, half = scenarios.lane_tables(6)
+    assert starts.shape == goals.shape == (2, 7, 6, 2) and half.shape == (2, 7)
+    for n in range(1, 7):
+        s, g = scenarios.bilateral(None, n) if n % 2 == 0 else scenarios.one_sided(None, n)
+        np.testing.assert_allclose(starts[1, n, :n], s)
+        np.testing.assert_allclose(goals[1, n, :n], g)
+        np.testing.assert_allclose(starts[0, n, :n], scenarios.one_sided(None, n)[0])
+        assert not starts[:, n, n:].any() and not goals[:, n, n:].any()
+    with pytest.raises(ValueError, match="num_slots must be an int >= 1"):
+        scenarios.lane_tables(0)
+
+
 def test_random_partial_team_separates_only_the_active_robots():
     active = np.array([1, 1, 1, 0, 0, 0, 0, 0], bool)
     half = smallest_accepted_half(3)  # sized for the 3 active robots, not the 8 slots

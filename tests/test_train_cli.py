@@ -145,6 +145,56 @@ def test_resume_accepts_a_run_written_before_later_fields_existed(straight_run, 
         assert _identical(a, b)
 
 
+def test_resume_that_adds_a_later_lane_stage_equals_the_run_that_had_it(tmp_path):
+    """A run stopped after 2 chunks (144 world-steps), whose ``config.json`` then gains lane
+    scenes from world-step 144 on, resumes and ends bit for bit as the run started with that
+    config, and apart from the run without them (8-step episodes, so scenes are redrawn); a
+    stage that would have begun before the checkpoint is refused, naming the field."""
+    short = ("--env.episode-length", "8")
+    lanes = ("--env.lane-fraction", "1.0", "--lane-from-env-steps", "144")
+    _cli(tmp_path / "full", *short, *lanes)
+    _cli(tmp_path / "plain", *short)
+    part = tmp_path / "part"
+    _cli(part, *short, "--max-chunks", "2")
+    path = part / "config.json"
+    meta = json.loads(path.read_text())
+    meta["config"]["env"]["lane_fraction"] = 1.0
+    meta["config"]["lane_from_env_steps"] = 143
+    path.write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"env\.lane_fraction \(checkpoint: 0\.0, now: 1\.0\)"):
+        train_cli.main(["--resume", "--out", str(part), "--no-progress"])
+    meta["config"]["lane_from_env_steps"] = 144
+    path.write_text(json.dumps(meta))
+    train_cli.main(["--resume", "--out", str(part), "--no-progress"])
+    full, plain = _actors(tmp_path / "full", 2), _actors(tmp_path / "plain", 2)
+    for a, b, c in zip(full, _actors(part, 2), plain, strict=True):
+        assert _identical(a, b) and not _identical(a, c)
+
+
+def test_selection_after_a_chunk_chooses_only_among_later_checkpoints(straight_run, tmp_path):
+    """``select_on_validation(run, after)`` (``compare_validation --after``) picks among the
+    checkpoints past ``after`` only, the part a continued run added."""
+    from experiments import compare_validation
+    from experiments.export_policy import select_on_validation
+    from masac_jax.checkpoint import Checkpointer
+
+    run_dir, _ = straight_run
+    with Checkpointer(run_dir / "checkpoints") as ck:
+        kept = ck.steps()
+    assert len(kept) >= 2
+    assert select_on_validation(run_dir, kept[-2])[0] == kept[-1]
+    assert select_on_validation(run_dir, 0)[0] in kept
+    with pytest.raises(FileNotFoundError, match="no checkpoints"):
+        select_on_validation(run_dir, kept[-1])
+    with pytest.raises(ValueError, match="after must be an int >= 0"):
+        select_on_validation(run_dir, -1)
+    out = tmp_path / "v.json"
+    args = [str(run_dir), "--out", str(out), "--cases", "random3=2", "--after", str(kept[-2])]
+    doc = compare_validation.main(args)
+    assert list(doc["policies"])[0].endswith(f"checkpoint chunk {kept[-1]}")
+    assert f"past chunk {kept[-2]}" in doc["what"]
+
+
 def test_resume_past_a_corrupt_checkpoint_completes_bit_identical(straight_run, tmp_path):
     """Stopped after 3 checkpoints, the newest truncated: resume falls back to step 2, moves step
     3 aside for inspection, trains chunks 3 and 4 again (writing step 3 anew) and ends with the
