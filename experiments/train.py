@@ -8,7 +8,9 @@ the defaults). Writes ``config.json``, ``metrics.csv`` (per chunk and seed), ``e
 evaluation at each checkpoint), ``reward_curve.png``, orbax checkpoints under ``checkpoints/`` and
 ``eval.json``. ``--resume`` continues the run in ``--out`` with the config of its own
 ``config.json``; a flag that changes it is refused, naming the field, except the fields of
-``masac_jax.checkpoint.RESUMABLE_FIELDS``. With several devices the seeds are sharded along a
+``masac_jax.checkpoint.RESUMABLE_FIELDS``, and a lane stage (``--env.lane-fraction``,
+``--lane-from-env-steps``) that begins after the run's newest checkpoint, which a run of the
+resulting config would have reached unchanged. With several devices the seeds are sharded along a
 ``seed`` mesh axis; across processes, pass ``--coordinator HOST:PORT --num-processes P
 --process-id I`` and the same ``--out`` to every process (JAX's multi-controller runtime).
 """
@@ -102,14 +104,27 @@ def _stored_run(out: Path) -> dict[str, Any]:
     return meta
 
 
+def _adds_later_stage(out: Path, stored: dict, current: dict) -> bool:
+    """Whether ``current`` only adds a lane stage that begins after ``out``'s newest checkpoint
+    (``checkpoint.before_later_stage``), so ``--resume`` may set its flags."""
+    from masac_jax.checkpoint import Checkpointer, before_later_stage
+
+    if not (out / "checkpoints").is_dir():
+        return False
+    with Checkpointer(out / "checkpoints") as ck:
+        steps = ck.steps()
+    return bool(steps) and before_later_stage(stored, current, max(steps))
+
+
 def parse(argv: list[str]) -> tuple[RunOptions, TrainConfig]:
     """The run options and the config of a command line.
 
     Raises ``ValueError`` for ``--resume`` without ``--out``, a run directory without
-    ``config.json``, a flag that changes the resumed run's config (naming the field), ``--seeds``
+    ``config.json``, a flag that changes the resumed run's config (naming the field; a lane stage
+    that begins after the newest checkpoint may be added), ``--seeds``
     below 1, and ``--num-processes`` above 1 without ``--out``.
     """
-    from masac_jax.checkpoint import config_mismatch
+    from masac_jax.checkpoint import LATER_STAGE_FIELDS, config_mismatch
 
     pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     pre.add_argument("--preset", choices=PRESET_NAMES, default=None)
@@ -150,6 +165,8 @@ def parse(argv: list[str]) -> tuple[RunOptions, TrainConfig]:
         raise ValueError(f"--alpha-inits must be positive, got {list(opts.alpha_inits)}")
     if stored is not None:
         diff = config_mismatch(stored["config"], config_to_dict(config), source="config.json")
+        if diff and _adds_later_stage(known.out, stored["config"], config_to_dict(config)):
+            diff = [d for d in diff if d.split(" ", 1)[0] not in LATER_STAGE_FIELDS]
         stored_seeds = int(stored.get("seeds", stored["num_seeds"]))
         if opts.seeds != stored_seeds:
             diff.append(f"seeds (config.json: {stored_seeds}, now: {opts.seeds})")
