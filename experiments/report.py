@@ -632,8 +632,7 @@ def failures_md(res: dict[str, Any]) -> str:
 
 
 SHIPPED_CURVES = (
-    ("lane50e", "`cpu` preset (`runs/lane50e`, shipped)"),
-    ("aavgf2long", "without the lane stage (`runs/aavgf2long`)"),
+    ("aavgf2long", "`cpu` preset (`runs/aavgf2long`, shipped)"),
     ("ctg99long", "without the forfeit and the average (`runs/ctg99long`)"),
     ("ct3", "discount 0.97 (`runs/ct3`)"),
     ("g97long", "bootstrap through collisions, 500k (`runs/g97long`)"),

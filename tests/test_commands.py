@@ -50,7 +50,7 @@ LONG = {
         "rewrites Table V of a committed results file (about 2 min); run small in "
         "test_table5_only_rewrites_table5_and_keeps_the_rest"
     ),
-    "python -m experiments.evaluate --runs runs/lane50e --out docs/results/evaluate": (
+    "python -m experiments.evaluate --runs runs/aavgf2long --out docs/results/evaluate": (
         "regenerates the committed results from the shipped MASAC's training run (7 to 9 "
         "min); the quick evaluation is tested in test_experiments.py"
     ),
