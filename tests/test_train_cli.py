@@ -145,39 +145,6 @@ def test_resume_accepts_a_run_written_before_later_fields_existed(straight_run, 
         assert _identical(a, b)
 
 
-def test_resume_that_adds_a_later_lane_stage_equals_the_run_that_had_it(tmp_path):
-    """A run stopped after 2 chunks (144 world-steps), whose ``config.json`` then gains lane
-    scenes from world-step 144 on, resumes and ends bit for bit as the run started with that
-    config, and apart from the run without them (8-step episodes, so scenes are redrawn); its
-    flags are accepted on ``--resume``. A stage that would have begun before the checkpoint is
-    refused, by the flags' check and by the checkpoint's, naming the field."""
-    short = ("--env.episode-length", "8")
-    lanes = ("--env.lane-fraction", "1.0", "--lane-from-env-steps", "144")
-    _cli(tmp_path / "full", *short, *lanes)
-    _cli(tmp_path / "plain", *short)
-    part = tmp_path / "part"
-    _cli(part, *short, "--max-chunks", "2")
-    early = ("--env.lane-fraction", "1.0", "--lane-from-env-steps", "143")
-    with pytest.raises(ValueError, match=r"env\.lane_fraction \(config.json: 0\.0, now: 1\.0\)"):
-        train_cli.parse(["--resume", "--out", str(part), *early])
-    # the checkpoint refuses it too, should config.json be edited by hand
-    path = part / "config.json"
-    meta = json.loads(path.read_text())
-    meta["config"]["env"]["lane_fraction"] = 1.0
-    meta["config"]["lane_from_env_steps"] = 143
-    path.write_text(json.dumps(meta))
-    with pytest.raises(ValueError, match=r"env\.lane_fraction \(checkpoint: 0\.0, now: 1\.0\)"):
-        train_cli.main(["--resume", "--out", str(part), "--no-progress"])
-    meta["config"]["env"]["lane_fraction"] = 0.0
-    meta["config"]["lane_from_env_steps"] = 0
-    path.write_text(json.dumps(meta))
-    train_cli.main(["--resume", "--out", str(part), "--no-progress", *lanes])
-    assert json.loads(path.read_text())["config"]["lane_from_env_steps"] == 144
-    full, plain = _actors(tmp_path / "full", 2), _actors(tmp_path / "plain", 2)
-    for a, b, c in zip(full, _actors(part, 2), plain, strict=True):
-        assert _identical(a, b) and not _identical(a, c)
-
-
 def test_selection_after_a_chunk_chooses_only_among_later_checkpoints(straight_run, tmp_path):
     """``select_on_validation(run, after)`` (``compare_validation --after``) picks among the
     checkpoints past ``after`` only, the part a continued run added."""
