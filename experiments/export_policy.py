@@ -7,13 +7,16 @@ metrics on 100 test scenes of each of ``REPORT_CASES`` (random scenes of 3, 6 an
 the jittered fixed scenes), drawn from the test key, disjoint from the validation scenes the run
 selected on. By default the checkpoint is the kept one with the best validation score (the mean
 over seeds of success minus collision share, the checkpointer's own criterion, read from the run's
-``eval.csv``) and the seed the best one on validation at that checkpoint.
+``eval.csv``) and the seed the best one on validation at that checkpoint; for a MASAC run, the
+demo's front-end, the best one there whose front-end passes ``make demo``'s scene
+(``passes_demo``; ``--no-demo-gate``: the best seed there, as for the learned baselines).
 ``--out`` is required, so the shipped policy (``masac_jax/pretrained``) is replaced only when
 asked for by name.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -105,10 +108,38 @@ def policy_report(policy: Policy, episodes: int = 100, split: str = "test") -> d
     return out
 
 
-def select_on_validation(run_dir: Path, after: int = 0) -> tuple[int, int]:
+DEMO_SCENARIO = "crossing"
+"""The scene ``make demo`` plans (``experiments.plan``'s default), un-jittered, with key 0."""
+
+
+def passes_demo(policy: Policy) -> bool:
+    """Whether ``policy``'s deterministic front-end, as ``make demo`` runs it (the planner's
+    world in the scene's own arena, its episode length, key 0), brings every robot of
+    ``DEMO_SCENARIO`` to its goal with no pair-step closer than ``safe_distance``."""
+    from envs import scenarios
+    from experiments.cases import draw_scene
+    from masac_jax.evaluate import rollout
+    from masac_jax.frontends import as_controller
+    from masac_jax.planner import HybridPlanner
+
+    n, h = scenarios.scenario_arena(DEMO_SCENARIO)
+    starts, goals = draw_scene(DEMO_SCENARIO, jax.random.PRNGKey(0), n, h)
+    params = HybridPlanner(policy, env={"arena_half_size": h}).env_params(n)
+    key = jax.random.split(jax.random.PRNGKey(0), 1)[0]
+    r = rollout(as_controller(policy, params), starts, goals, params, key)
+    m = episode_metrics(r)
+    return bool(m["success"] == 1.0) and int(m["collisions"]) == 0
+
+
+def select_on_validation(
+    run_dir: Path, after: int = 0, gate: Callable[[Policy], bool] | None = None
+) -> tuple[int, int]:
     """``(step, seed)``: the kept checkpoint with the best mean validation score over seeds, and
     the best seed there (score: success minus collision share, as in ``eval.csv``). ``after``:
-    only checkpoints past that chunk (a continued run's new part)."""
+    only checkpoints past that chunk (a continued run's new part). ``gate`` (e.g.
+    ``passes_demo``): the best seed at that checkpoint that passes it; the checkpoint stays the
+    one the mean over seeds chose (the one every seed is evaluated at), and ``ValueError`` if no
+    seed there passes."""
     if not isinstance(after, int) or after < 0:
         raise ValueError(f"after must be an int >= 0 (a checkpoint chunk), got {after!r}")
     with Checkpointer(run_dir / "checkpoints") as ck:
@@ -126,8 +157,17 @@ def select_on_validation(run_dir: Path, after: int = 0) -> tuple[int, int]:
     if not score:
         raise FileNotFoundError(f"{run_dir}: eval.csv has no row of a kept checkpoint {steps}")
     step = max(score, key=lambda s: (np.mean(list(score[s].values())), s))
-    seed = max(score[step], key=lambda k: (score[step][k], -k))
-    return step, seed
+    ranked = sorted(score[step], key=lambda k: (-score[step][k], k))
+    if gate is None:
+        return step, ranked[0]
+    for seed in ranked:
+        if gate(load_policy(run_dir, seed, step)):
+            return step, seed
+    raise ValueError(
+        f"{run_dir}: no seed at the validation-chosen checkpoint (chunk {step}) passes the gate "
+        f"{getattr(gate, '__name__', gate)}; pass --seed and --step to export one anyway, or "
+        "--no-demo-gate"
+    )
 
 
 def _parser():
@@ -143,6 +183,15 @@ def _parser():
         help="checkpoint (chunk); default: the best kept one on validation (mean over seeds)",
     )
     ap.add_argument(
+        "--demo-gate",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="without --seed and --step, the seed is the best on validation among those whose "
+        f"front-end passes the demo's scene ({DEMO_SCENARIO}: every robot arrives, no "
+        "collision; passes_demo); default: on for a MASAC run (the demo's front-end), off for "
+        "the learned baselines",
+    )
+    ap.add_argument(
         "--out", type=Path, required=True, help="the policy directory to write (required)"
     )
     return ap
@@ -152,7 +201,11 @@ def main(argv: list[str] | None = None) -> dict:
     args = _parser().parse_args(argv)
     step, seed = args.step, args.seed
     if step is None or seed is None:
-        best_step, best_seed = select_on_validation(args.run_dir)
+        from experiments.evaluation import run_algorithm
+
+        on = run_algorithm(args.run_dir) == "masac" if args.demo_gate is None else args.demo_gate
+        gate = passes_demo if on and step is None and seed is None else None
+        best_step, best_seed = select_on_validation(args.run_dir, gate=gate)
         step = best_step if step is None else step
         seed = best_seed if seed is None else seed
     policy = load_policy(args.run_dir, seed, step)

@@ -169,6 +169,47 @@ def test_selection_after_a_chunk_chooses_only_among_later_checkpoints(straight_r
     assert f"past chunk {kept[-2]}" in doc["what"]
 
 
+def test_selection_gate_takes_the_next_seed_at_the_same_checkpoint_or_refuses(straight_run):
+    """``select_on_validation(run, gate=...)``: the checkpoint stays the one the mean over seeds
+    chose; the seed is the best there that the gate passes, tried in validation order; none
+    passing raises, naming the checkpoint."""
+    from experiments.export_policy import select_on_validation
+
+    run_dir, _ = straight_run
+    step, best = select_on_validation(run_dir)
+    tried = []
+
+    def not_the_best(pol):
+        tried.append(pol.info["seed"])
+        return pol.info["seed"] != best
+
+    assert select_on_validation(run_dir, gate=not_the_best) == (step, 1 - best)
+    assert tried == [best, 1 - best]
+    with pytest.raises(ValueError, match=rf"validation-chosen checkpoint \(chunk {step}\)"):
+        select_on_validation(run_dir, gate=lambda pol: False)
+
+
+def test_demo_gate_passes_the_shipped_policy_and_refuses_an_untrained_one(straight_run, tmp_path):
+    """``passes_demo`` is the demo's own front-end check (every robot of the crossing scene
+    arrives, no collision): the shipped policy passes, the tiny run's policy does not, so
+    ``export_policy`` without ``--seed``/``--step`` refuses the tiny run before writing."""
+    from experiments import export_policy
+    from masac_jax.policy import load_pretrained
+
+    run_dir, _ = straight_run
+    assert export_policy.passes_demo(load_pretrained())
+    # the shipped baselines, chosen without the gate (docs/training.md, "The shipped policy")
+    got = {
+        name: export_policy.passes_demo(load_pretrained(name))
+        for name in ("maddpg", "matd3", "maac")
+    }
+    assert got == {"maddpg": False, "matd3": False, "maac": True}
+    assert not export_policy.passes_demo(load_policy(run_dir, 0))
+    with pytest.raises(ValueError, match="passes the gate passes_demo"):
+        export_policy.main([str(run_dir), "--out", str(tmp_path / "p")])
+    assert not (tmp_path / "p").exists()
+
+
 def test_resume_past_a_corrupt_checkpoint_completes_bit_identical(straight_run, tmp_path):
     """Stopped after 3 checkpoints, the newest truncated: resume falls back to step 2, moves step
     3 aside for inspection, trains chunks 3 and 4 again (writing step 3 anew) and ends with the
