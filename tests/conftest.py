@@ -35,6 +35,7 @@ LONGEST_FIRST = (
     "test_planner.py",
     "test_qp_grad.py",
     "test_experiments.py",
+    "test_train_stages.py",
 )
 
 
