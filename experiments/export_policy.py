@@ -114,20 +114,16 @@ DEMO_SCENARIO = "crossing"
 
 def passes_demo(policy: Policy) -> bool:
     """Whether ``policy``'s deterministic front-end, as ``make demo`` runs it (the planner's
-    world in the scene's own arena, its episode length, key 0), brings every robot of
-    ``DEMO_SCENARIO`` to its goal with no pair-step closer than ``safe_distance``."""
+    front-end in the scene's own arena, key 0; ``HybridPlanner.front_end``), brings every robot
+    of ``DEMO_SCENARIO`` to its goal with no pair-step closer than ``safe_distance``."""
     from envs import scenarios
     from experiments.cases import draw_scene
-    from masac_jax.evaluate import rollout
-    from masac_jax.frontends import as_controller
     from masac_jax.planner import HybridPlanner
 
     n, h = scenarios.scenario_arena(DEMO_SCENARIO)
-    starts, goals = draw_scene(DEMO_SCENARIO, jax.random.PRNGKey(0), n, h)
-    params = HybridPlanner(policy, env={"arena_half_size": h}).env_params(n)
-    key = jax.random.split(jax.random.PRNGKey(0), 1)[0]
-    r = rollout(as_controller(policy, params), starts, goals, params, key)
-    m = episode_metrics(r)
+    key = jax.random.PRNGKey(0)
+    starts, goals = draw_scene(DEMO_SCENARIO, key, n, h)
+    m = HybridPlanner(policy, env={"arena_half_size": h}).front_end(starts, goals, key)["frontend"]
     return bool(m["success"] == 1.0) and int(m["collisions"]) == 0
 
 

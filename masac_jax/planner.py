@@ -521,9 +521,20 @@ class HybridPlanner:
         values, starts or goals outside the arena, or starts closer than ``safe_distance``.
         """
         s, g, single = self._check(starts, goals)
+        return self._result(self._front_end(s, g, key), single)
+
+    def front_end(self, starts: Any, goals: Any, key: jax.Array | None = None) -> dict[str, Any]:
+        """The front-end alone, as ``plan`` runs it, without the back-end: ``waypoints``,
+        ``goals``, ``frontend`` (its ``episode_metrics``), ``arrival_step``, ``reached`` and
+        ``min_distance_waypoints`` of one scene ``[N, 2]`` or a batch ``[B, N, 2]``; the same
+        input checks as ``plan``."""
+        s, g, single = self._check(starts, goals)
+        front = self._front_end(s, g, key)
+        return jax.tree.map(lambda x: x[0], front) if single else front
+
+    def _front_end(self, s: np.ndarray, g: np.ndarray, key: jax.Array | None) -> dict[str, Any]:
         key = jax.random.PRNGKey(0) if key is None else key
-        front = self._program("plan", *s.shape[:2])(jnp.asarray(s), jnp.asarray(g), key)
-        return self._result(front, single)
+        return self._program("plan", *s.shape[:2])(jnp.asarray(s), jnp.asarray(g), key)
 
     def smooth(self, waypoints: Any, goals: Any = None) -> PlanResult:
         """The back-end alone on waypoints a user already has: ``[N, T+1, 2]`` (one every

@@ -105,6 +105,21 @@ def test_smooth_equals_the_back_end_half_of_plan(batch):
     assert one.waypoints.shape == (3, 51, 2) and bool(one.reached.all())
 
 
+def test_front_end_is_the_front_end_half_of_plan(batch):
+    """``front_end`` runs plan's own compiled front-end program, without the back-end."""
+    planner, starts, goals, res = batch
+    traces = planner.traces
+    front = planner.front_end(starts, goals)
+    assert planner.traces == traces
+    np.testing.assert_array_equal(front["waypoints"], res.waypoints)
+    np.testing.assert_array_equal(front["arrival_step"], res.arrival_step)
+    for k in res.frontend:
+        np.testing.assert_array_equal(front["frontend"][k], res.frontend[k])
+    one = planner.front_end(starts[1], goals[1])
+    assert one["waypoints"].shape == (3, 51, 2)
+    assert float(one["frontend"]["success"]) == float(res.frontend["success"][1])
+
+
 def test_save_and_load_round_trip_exactly(batch, tmp_path):
     _, _, _, res = batch
     path = res.save(tmp_path / "plan.json", metadata={"scene": "random"})
