@@ -8,11 +8,13 @@ the defaults). Writes ``config.json``, ``metrics.csv`` (per chunk and seed), ``e
 evaluation at each checkpoint), ``reward_curve.png``, orbax checkpoints under ``checkpoints/`` and
 ``eval.json``. ``--resume`` continues the run in ``--out`` with the config of its own
 ``config.json``; a flag that changes it is refused, naming the field, except the fields of
-``masac_jax.checkpoint.RESUMABLE_FIELDS``, and a lane stage (``--env.lane-fraction``,
-``--lane-from-env-steps``) that begins after the run's newest checkpoint, which a run of the
-resulting config would have reached unchanged. With several devices the seeds are sharded along a
-``seed`` mesh axis; across processes, pass ``--coordinator HOST:PORT --num-processes P
---process-id I`` and the same ``--out`` to every process (JAX's multi-controller runtime).
+``masac_jax.checkpoint.RESUMABLE_FIELDS``, and a later stage that begins after the run's newest
+checkpoint, which a run of the resulting config would have reached unchanged: lane scenes
+(``--env.lane-fraction``, ``--lane-from-env-steps``) or a cool-down of the learning rates
+(``--lr-final-fraction``, ``--lr-decay-from-env-steps``) added to a run of constant rates. With
+several devices the seeds are sharded along a ``seed`` mesh axis; across processes, pass
+``--coordinator HOST:PORT --num-processes P --process-id I`` and the same ``--out`` to every
+process (JAX's multi-controller runtime).
 """
 
 from __future__ import annotations
@@ -104,27 +106,27 @@ def _stored_run(out: Path) -> dict[str, Any]:
     return meta
 
 
-def _adds_later_stage(out: Path, stored: dict, current: dict) -> bool:
-    """Whether ``current`` only adds a lane stage that begins after ``out``'s newest checkpoint
-    (``checkpoint.before_later_stage``), so ``--resume`` may set its flags."""
-    from masac_jax.checkpoint import Checkpointer, before_later_stage
+def _later_stage_fields(out: Path, stored: dict, current: dict) -> frozenset[str]:
+    """The fields of the later stages that ``current`` adds after ``out``'s newest checkpoint
+    (``checkpoint.later_stage_fields``), which ``--resume`` may therefore set."""
+    from masac_jax.checkpoint import Checkpointer, later_stage_fields
 
     if not (out / "checkpoints").is_dir():
-        return False
+        return frozenset()
     with Checkpointer(out / "checkpoints") as ck:
         steps = ck.steps()
-    return bool(steps) and before_later_stage(stored, current, max(steps))
+    return later_stage_fields(stored, current, max(steps)) if steps else frozenset()
 
 
 def parse(argv: list[str]) -> tuple[RunOptions, TrainConfig]:
     """The run options and the config of a command line.
 
     Raises ``ValueError`` for ``--resume`` without ``--out``, a run directory without
-    ``config.json``, a flag that changes the resumed run's config (naming the field; a lane stage
-    that begins after the newest checkpoint may be added), ``--seeds``
+    ``config.json``, a flag that changes the resumed run's config (naming the field; a later
+    stage that begins after the newest checkpoint may be added), ``--seeds``
     below 1, and ``--num-processes`` above 1 without ``--out``.
     """
-    from masac_jax.checkpoint import LATER_STAGE_FIELDS, config_mismatch
+    from masac_jax.checkpoint import config_mismatch
 
     pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     pre.add_argument("--preset", choices=PRESET_NAMES, default=None)
@@ -165,8 +167,9 @@ def parse(argv: list[str]) -> tuple[RunOptions, TrainConfig]:
         raise ValueError(f"--alpha-inits must be positive, got {list(opts.alpha_inits)}")
     if stored is not None:
         diff = config_mismatch(stored["config"], config_to_dict(config), source="config.json")
-        if diff and _adds_later_stage(known.out, stored["config"], config_to_dict(config)):
-            diff = [d for d in diff if d.split(" ", 1)[0] not in LATER_STAGE_FIELDS]
+        if diff:
+            free = _later_stage_fields(known.out, stored["config"], config_to_dict(config))
+            diff = [d for d in diff if d.split(" ", 1)[0] not in free]
         stored_seeds = int(stored.get("seeds", stored["num_seeds"]))
         if opts.seeds != stored_seeds:
             diff.append(f"seeds (config.json: {stored_seeds}, now: {opts.seeds})")

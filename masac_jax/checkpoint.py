@@ -22,15 +22,24 @@ import orbax.checkpoint as ocp
 
 from masac_jax.config import canonical_config_dict
 
-__all__ = ["Checkpointer", "config_mismatch", "LATER_STAGE_FIELDS", "RESUMABLE_FIELDS"]
+__all__ = [
+    "Checkpointer",
+    "config_mismatch",
+    "later_stage_fields",
+    "LATER_STAGE_FIELDS",
+    "RESUMABLE_FIELDS",
+]
 
 # Fields that may change between a run and its resumption.
 RESUMABLE_FIELDS = frozenset({"total_env_steps", "eval_every_chunks", "eval_episodes"})
 
-# The lane stage's fields (``env.lane_fraction`` from ``lane_from_env_steps`` on): a checkpoint
-# written without lane scenes, before the stage the current config starts, is the state that
-# config had reached too, so resuming from it may add the stage.
-LATER_STAGE_FIELDS = frozenset({"env.lane_fraction", "env.lane_jitter", "lane_from_env_steps"})
+# The later stages a resume may add to a run whose newest checkpoint lies before them, since the
+# run with the stage had reached the same state there: the lane stage (``env.lane_fraction`` from
+# ``lane_from_env_steps`` on) and the learning rates' cool-down (``lr_final_fraction`` from
+# ``lr_decay_from_env_steps`` on).
+LANE_STAGE_FIELDS = frozenset({"env.lane_fraction", "env.lane_jitter", "lane_from_env_steps"})
+LR_STAGE_FIELDS = frozenset({"lr_final_fraction", "lr_decay_from_env_steps"})
+LATER_STAGE_FIELDS = LANE_STAGE_FIELDS | LR_STAGE_FIELDS
 
 
 def chunk_env_steps(config: dict[str, Any], step: int) -> int:
@@ -40,11 +49,19 @@ def chunk_env_steps(config: dict[str, Any], step: int) -> int:
     return c["warmup_env_steps"] + step * per_chunk
 
 
-def before_later_stage(saved: dict[str, Any], current: dict[str, Any], step: int) -> bool:
-    """Whether checkpoint ``step`` of ``saved`` had no lane scene and lies before ``current``'s
-    lane stage, so the two configs' runs agree up to it (``LATER_STAGE_FIELDS``)."""
+def later_stage_fields(saved: dict[str, Any], current: dict[str, Any], step: int) -> frozenset[str]:
+    """The fields of ``LATER_STAGE_FIELDS`` that may differ between checkpoint ``step`` of
+    ``saved`` and ``current``: those of each stage that ``saved`` did not have and that begins in
+    ``current`` at or after the checkpoint's world-step, so the two runs agree up to it. The
+    lane stage needs ``saved`` without lane scenes; the cool-down, ``saved`` at constant rates."""
     s, c = canonical_config_dict(saved), canonical_config_dict(current)
-    return s["env"]["lane_fraction"] == 0 and c["lane_from_env_steps"] >= chunk_env_steps(c, step)
+    at = chunk_env_steps(c, step)
+    fields: frozenset[str] = frozenset()
+    if s["env"]["lane_fraction"] == 0 and c["lane_from_env_steps"] >= at:
+        fields |= LANE_STAGE_FIELDS
+    if s["lr_final_fraction"] == 1 and c["lr_decay_from_env_steps"] >= at:
+        fields |= LR_STAGE_FIELDS
+    return fields
 
 
 def config_mismatch(
@@ -131,8 +148,8 @@ class Checkpointer:
     ) -> tuple[int, Any] | None:
         """The newest readable checkpoint (or ``step``) as ``(step, state)``; ``None`` if none.
 
-        ``meta["config"]`` and ``meta["num_seeds"]`` must match the stored ones (but for a lane
-        stage that starts after the step, ``before_later_stage``). An unreadable
+        ``meta["config"]`` and ``meta["num_seeds"]`` must match the stored ones (but for a later
+        stage that starts after the step, ``later_stage_fields``). An unreadable
         step is skipped with a warning and, with ``quarantine``, moved aside (``quarantine``).
         """
         steps = [step] if step is not None else sorted(self.steps(), reverse=True)
@@ -159,8 +176,8 @@ class Checkpointer:
                 skip(s, "unreadable", err)
                 continue
             diff = config_mismatch(saved.get("config", {}), meta["config"])
-            if diff and before_later_stage(saved.get("config", {}), meta["config"], s):
-                diff = [d for d in diff if d.split(" ", 1)[0] not in LATER_STAGE_FIELDS]
+            free = later_stage_fields(saved.get("config", {}), meta["config"], s)
+            diff = [d for d in diff if d.split(" ", 1)[0] not in free]
             if saved.get("num_seeds") != meta["num_seeds"]:
                 diff.append(
                     f"num_seeds (checkpoint: {saved.get('num_seeds')}, now: {meta['num_seeds']})"

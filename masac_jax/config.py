@@ -158,6 +158,12 @@ class TrainConfig:
     constant rate, the paper's reading; our addition). The temperature's rate stays constant.
     In ``(0, 1]``. A resume with a longer ``total_env_steps`` lays the schedule over the new
     length, so the rate rises back to where the longer schedule has it."""
+    lr_decay_from_env_steps: int = 0
+    """World-step from which the fall of ``lr_final_fraction`` begins: the rates stay at their
+    value until then and fall linearly to the final fraction at the run's end (0: over the
+    whole run). A cool-down stage that a resume may add to a run of constant rates
+    (``checkpoint.later_stage_fields``). Below ``total_env_steps`` when the rates fall; our
+    addition."""
     gamma: float = 0.99
     """Default of ``HParams.gamma`` (paper: not given)."""
     reward_scale: float = 1.0
@@ -291,7 +297,13 @@ class TrainConfig:
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"TrainConfig.{name} must be an int >= 1, got {value!r}")
-        for name in ("curriculum_env_steps", "collision_value_env_steps", "lane_from_env_steps"):
+        stages = (
+            "curriculum_env_steps",
+            "collision_value_env_steps",
+            "lane_from_env_steps",
+            "lr_decay_from_env_steps",
+        )
+        for name in stages:
             steps = getattr(self, name)
             if not isinstance(steps, int) or isinstance(steps, bool) or steps < 0:
                 raise ValueError(f"TrainConfig.{name} must be an int >= 0, got {steps!r}")
@@ -394,6 +406,11 @@ class TrainConfig:
         for name, (ok, want) in checks.items():
             if not ok or not math.isfinite(float(getattr(self, name))):
                 raise ValueError(f"TrainConfig.{name} must be {want}, got {getattr(self, name)!r}")
+        if self.lr_final_fraction < 1 and self.lr_decay_from_env_steps >= self.total_env_steps:
+            raise ValueError(
+                "TrainConfig.lr_decay_from_env_steps must be below total_env_steps "
+                f"({self.total_env_steps}) when the rates fall, got {self.lr_decay_from_env_steps}"
+            )
 
 
 def config_to_dict(config: TrainConfig) -> dict[str, Any]:

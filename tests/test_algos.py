@@ -146,6 +146,29 @@ def test_learning_rate_schedule_falls_linearly_and_rejects_bad_fractions():
             dataclasses.replace(TINY, lr_final_fraction=bad).validate()
 
 
+def test_learning_rate_cool_down_holds_the_rate_until_its_world_step_then_falls_to_the_end():
+    """``lr_decay_from_env_steps``: factor 1 up to the update of that world-step, then linear to
+    ``lr_final_fraction`` at ``total_updates``; a start at or past the run's end is refused."""
+    half = TINY.warmup_env_steps + (TINY.total_env_steps - TINY.warmup_env_steps) // 2
+    cfg = dataclasses.replace(TINY, lr_final_fraction=0.2, lr_decay_from_env_steps=half)
+    start = (half - cfg.warmup_env_steps) / cfg.env_steps_per_iter * cfg.updates_per_iter
+    total = cfg.total_updates
+    assert 0 < start < total
+    for u in (0, int(start) - 1, int(start)):
+        assert float(lr_factor(cfg, jnp.int32(u))) == pytest.approx(1.0, abs=1e-6)
+    mid = (start + total) / 2
+    assert float(lr_factor(cfg, jnp.float32(mid))) == pytest.approx(0.6, abs=1e-5)
+    assert float(lr_factor(cfg, jnp.int32(total))) == pytest.approx(0.2)
+    # without the cool-down the same fraction falls over the whole run
+    whole = dataclasses.replace(cfg, lr_decay_from_env_steps=0)
+    assert float(lr_factor(whole, jnp.int32(int(start)))) < 0.99
+    cfg.validate()
+    with pytest.raises(ValueError, match=r"lr_decay_from_env_steps must be below total_env_steps"):
+        dataclasses.replace(cfg, lr_decay_from_env_steps=cfg.total_env_steps).validate()
+    with pytest.raises(ValueError, match=r"lr_decay_from_env_steps must be an int >= 0"):
+        dataclasses.replace(cfg, lr_decay_from_env_steps=-1).validate()
+
+
 @pytest.mark.parametrize("name", ["masac", "maddpg", "maac"])
 def test_learning_rate_schedule_scales_every_network_step(name):
     """At the end of the schedule an update moves the critic by exactly ``lr_final_fraction``

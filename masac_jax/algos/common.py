@@ -143,11 +143,15 @@ def adam(grad_clip: float) -> optax.GradientTransformation:
 
 
 def lr_factor(config: TrainConfig, updates: jax.Array) -> jax.Array:
-    """Learning-rate multiplier after ``updates`` gradient updates: linear from 1 to
-    ``config.lr_final_fraction`` over ``config.total_updates``, then constant."""
+    """Learning-rate multiplier after ``updates`` gradient updates: 1 until the update of world-step
+    ``config.lr_decay_from_env_steps``, then linear to ``config.lr_final_fraction`` at
+    ``config.total_updates``, then constant."""
     if config.lr_final_fraction == 1.0:
         return jnp.ones((), jnp.float32)
-    done = jnp.minimum(updates.astype(jnp.float32) / max(config.total_updates, 1), 1.0)
+    learn = max(config.lr_decay_from_env_steps - config.warmup_env_steps, 0)
+    start = learn / config.env_steps_per_iter * config.updates_per_iter
+    span = max(config.total_updates - start, 1.0)
+    done = jnp.clip((updates.astype(jnp.float32) - start) / span, 0.0, 1.0)
     return 1.0 - (1.0 - config.lr_final_fraction) * done
 
 
