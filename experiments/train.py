@@ -106,16 +106,15 @@ def _stored_run(out: Path) -> dict[str, Any]:
     return meta
 
 
-def _later_stage_fields(out: Path, stored: dict, current: dict) -> frozenset[str]:
-    """The fields of the later stages that ``current`` adds after ``out``'s newest checkpoint
-    (``checkpoint.later_stage_fields``), which ``--resume`` may therefore set."""
-    from masac_jax.checkpoint import Checkpointer, later_stage_fields
+def _newest_step(out: Path) -> int | None:
+    """The newest checkpoint step in ``out`` (``None`` if it has none)."""
+    from masac_jax.checkpoint import Checkpointer
 
     if not (out / "checkpoints").is_dir():
-        return frozenset()
+        return None
     with Checkpointer(out / "checkpoints") as ck:
         steps = ck.steps()
-    return later_stage_fields(stored, current, max(steps)) if steps else frozenset()
+    return max(steps) if steps else None
 
 
 def parse(argv: list[str]) -> tuple[RunOptions, TrainConfig]:
@@ -126,7 +125,7 @@ def parse(argv: list[str]) -> tuple[RunOptions, TrainConfig]:
     stage that begins after the newest checkpoint may be added), ``--seeds``
     below 1, and ``--num-processes`` above 1 without ``--out``.
     """
-    from masac_jax.checkpoint import config_mismatch
+    from masac_jax.checkpoint import resume_mismatch
 
     pre = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     pre.add_argument("--preset", choices=PRESET_NAMES, default=None)
@@ -166,10 +165,9 @@ def parse(argv: list[str]) -> tuple[RunOptions, TrainConfig]:
     if any(not (a > 0 and math.isfinite(a)) for a in opts.alpha_inits):
         raise ValueError(f"--alpha-inits must be positive, got {list(opts.alpha_inits)}")
     if stored is not None:
-        diff = config_mismatch(stored["config"], config_to_dict(config), source="config.json")
-        if diff:
-            free = _later_stage_fields(known.out, stored["config"], config_to_dict(config))
-            diff = [d for d in diff if d.split(" ", 1)[0] not in free]
+        diff = resume_mismatch(
+            stored["config"], config_to_dict(config), _newest_step(known.out), source="config.json"
+        )
         stored_seeds = int(stored.get("seeds", stored["num_seeds"]))
         if opts.seeds != stored_seeds:
             diff.append(f"seeds (config.json: {stored_seeds}, now: {opts.seeds})")

@@ -26,6 +26,7 @@ __all__ = [
     "Checkpointer",
     "config_mismatch",
     "later_stage_fields",
+    "resume_mismatch",
     "LATER_STAGE_FIELDS",
     "RESUMABLE_FIELDS",
 ]
@@ -84,6 +85,18 @@ def config_mismatch(
         elif a != b and not (isinstance(a, list | tuple) and list(a) == list(b or [])):
             out.append(f"{prefix}{name} ({source}: {a!r}, now: {b!r})")
     return out
+
+
+def resume_mismatch(
+    saved: dict[str, Any], current: dict[str, Any], step: int | None, source: str = "checkpoint"
+) -> list[str]:
+    """``config_mismatch`` less the fields of the later stages that ``current`` adds after
+    checkpoint ``step`` (``later_stage_fields``; ``None``: no checkpoint, so none)."""
+    diff = config_mismatch(saved, current, source=source)
+    if not diff or step is None:
+        return diff
+    free = later_stage_fields(saved, current, step)
+    return [d for d in diff if d.split(" ", 1)[0] not in free]
 
 
 class Checkpointer:
@@ -175,9 +188,7 @@ class Checkpointer:
             except Exception as err:  # unreadable: fall back to an older checkpoint
                 skip(s, "unreadable", err)
                 continue
-            diff = config_mismatch(saved.get("config", {}), meta["config"])
-            free = later_stage_fields(saved.get("config", {}), meta["config"], s)
-            diff = [d for d in diff if d.split(" ", 1)[0] not in free]
+            diff = resume_mismatch(saved.get("config", {}), meta["config"], s)
             if saved.get("num_seeds") != meta["num_seeds"]:
                 diff.append(
                     f"num_seeds (checkpoint: {saved.get('num_seeds')}, now: {meta['num_seeds']})"
